@@ -1,0 +1,1 @@
+"""Plant backends implementing rt_core.plant.Plant, looked up by name and imported lazily."""

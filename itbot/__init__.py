@@ -1,0 +1,1 @@
+"""Composition root: the `itbot` command, the offline simulator and the paper reproduction."""

@@ -1,0 +1,5 @@
+import sys
+
+from itbot.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""One module per `itbot` subcommand; each imports only argparse at top level (see itbot.cli)."""

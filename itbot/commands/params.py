@@ -1,0 +1,31 @@
+"""`itbot params [--config FILE] [--json]`: show every physical parameter with unit and source."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("params", help="list physical parameters (unit, source); validate a TOML file")
+    p.add_argument("--config", metavar="FILE", help="TOML file of overrides to validate and show")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from itbot.cli import CliError
+    from rt_core.params import ParamError, describe_params, load_params
+
+    try:
+        params = load_params(args.config)
+    except ParamError as exc:
+        raise CliError(str(exc)) from None
+    rows = describe_params(params)
+    if args.json:
+        print(json.dumps([dict(zip(("section", "name", "value", "unit", "source"), r)) for r in rows]))
+        return 0
+    for section, name, value, unit, source in rows:
+        print(f"[{section}] {name:<22} {value!s:<22} {unit:<11} {source}")
+    return 0

@@ -1,0 +1,233 @@
+"""Kinematics and joint-space dynamics of the iTbot 2R arm, in the controller's coordinates.
+
+Coordinates: the controller's joint angles theta are the modified-DH joint variables of the paper's
+Table 2; the physical link angles are phi1 = theta1 + pi/2 and phi2 = theta2 + pi (DESIGN.md section 2).
+So theta = 0 points link 1 straight up and folds link 2 back onto it.
+
+Two layers:
+- compiled kernels (`*_k`) taking a packed model vector `P` and scalars, returning tuples of floats
+  (no allocation), called by the FPGA emulation and the RT step;
+- the public NumPy API (`forward_kinematics`, `jacobian`, `inverse_kinematics`, `mass_matrix`,
+  `coriolis`, `gravity`, ...) taking an optional `ItbotParams`, used by tests, trajectories and tools.
+
+`pack_model(params, include_rotor)` builds P. With include_rotor=True the motors' reflected rotor
+inertia N^2 J_rotor is added to the diagonal of M (it is ~half the joint-1 inertia); the public
+`mass_matrix` is the rigid body alone, as documented.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from rt_core.jit import njit
+from rt_core.params import DEFAULT_PARAMS, ItbotParams
+
+# Layout of the packed model vector P (indices are compile-time constants in the kernels).
+P_L1 = 0  # link 1 length (m)
+P_L2 = 1  # link 2 length (m)
+P_A = 2  # I1 + I2 + m1 x1^2 + m2 (l1^2 + x2^2)  (kg m^2)
+P_B = 3  # m2 l1 x2  (kg m^2)
+P_D = 4  # I2 + m2 x2^2  (kg m^2)
+P_G1 = 5  # g (m1 x1 + m2 l1), zero when mounted horizontally  (N m)
+P_G2 = 6  # g m2 x2, zero when mounted horizontally  (N m)
+P_JR1 = 7  # reflected rotor inertia at joint 1, or 0  (kg m^2)
+P_JR2 = 8  # reflected rotor inertia at joint 2, or 0  (kg m^2)
+P_SIZE = 9
+
+HALF_PI = 0.5 * math.pi
+
+
+class UnreachableError(ValueError):
+    """A Cartesian point outside the annulus the two links can reach."""
+
+
+def pack_model(params: ItbotParams | None = None, include_rotor: bool = True) -> np.ndarray:
+    """The dynamics of `params` as the flat vector the compiled kernels read."""
+    p = params or DEFAULT_PARAMS
+    r = p.robot
+    gravity_on = 1.0 if r.vertical else 0.0
+    P = np.zeros(P_SIZE)
+    P[P_L1], P[P_L2] = r.l1, r.l2
+    P[P_A] = r.inertia1 + r.inertia2 + r.m1 * r.x1**2 + r.m2 * (r.l1**2 + r.x2**2)
+    P[P_B] = r.m2 * r.l1 * r.x2
+    P[P_D] = r.inertia2 + r.m2 * r.x2**2
+    P[P_G1] = gravity_on * r.g * (r.m1 * r.x1 + r.m2 * r.l1)
+    P[P_G2] = gravity_on * r.g * r.m2 * r.x2
+    if include_rotor:
+        P[P_JR1] = p.joint1.reflected_inertia
+        P[P_JR2] = p.joint2.reflected_inertia
+    return P
+
+
+# ---------------------------------------------------------------- compiled kernels (no allocation)
+
+
+@njit
+def fk_k(P: np.ndarray, q1: float, q2: float) -> tuple[float, float]:
+    """End-effector (x, y) in the base frame (m)."""
+    phi1 = q1 + HALF_PI
+    phi12 = phi1 + q2 + math.pi
+    return (P[P_L1] * math.cos(phi1) + P[P_L2] * math.cos(phi12),
+            P[P_L1] * math.sin(phi1) + P[P_L2] * math.sin(phi12))
+
+
+@njit
+def jacobian_k(P: np.ndarray, q1: float, q2: float) -> tuple[float, float, float, float]:
+    """d(x, y)/d(theta1, theta2) as (j11, j12, j21, j22)."""
+    phi1 = q1 + HALF_PI
+    phi12 = phi1 + q2 + math.pi
+    s1, c1 = math.sin(phi1), math.cos(phi1)
+    s12, c12 = math.sin(phi12), math.cos(phi12)
+    l1, l2 = P[P_L1], P[P_L2]
+    return (-l1 * s1 - l2 * s12, -l2 * s12, l1 * c1 + l2 * c12, l2 * c12)
+
+
+@njit
+def mass_k(P: np.ndarray, q2: float) -> tuple[float, float, float]:
+    """Joint-space inertia (m11, m12, m22), reflected rotor inertia included if packed."""
+    cb = P[P_B] * math.cos(q2 + math.pi)
+    return (P[P_A] + 2.0 * cb + P[P_JR1], P[P_D] + cb, P[P_D] + P[P_JR2])
+
+
+@njit
+def bias_k(P: np.ndarray, q1: float, q2: float, dq1: float, dq2: float) -> tuple[float, float]:
+    """C(q, dq) dq + G(q): everything in the dynamics that is not M ddq."""
+    phi1 = q1 + HALF_PI
+    phi2 = q2 + math.pi
+    h = P[P_B] * math.sin(phi2)
+    c1 = math.cos(phi1)
+    c12 = math.cos(phi1 + phi2)
+    return (-h * (2.0 * dq1 * dq2 + dq2 * dq2) + P[P_G1] * c1 + P[P_G2] * c12,
+            h * dq1 * dq1 + P[P_G2] * c12)
+
+
+@njit
+def forward_dynamics_k(P: np.ndarray, q1: float, q2: float, dq1: float, dq2: float,
+                       tau1: float, tau2: float) -> tuple[float, float]:
+    """Joint accelerations M^-1 (tau - C dq - G), by the closed-form 2x2 inverse."""
+    m11, m12, m22 = mass_k(P, q2)
+    b1, b2 = bias_k(P, q1, q2, dq1, dq2)
+    r1 = tau1 - b1
+    r2 = tau2 - b2
+    inv_det = 1.0 / (m11 * m22 - m12 * m12)
+    return ((m22 * r1 - m12 * r2) * inv_det, (m11 * r2 - m12 * r1) * inv_det)
+
+
+@njit
+def inverse_dynamics_k(P: np.ndarray, q1: float, q2: float, dq1: float, dq2: float,
+                       ddq1: float, ddq2: float) -> tuple[float, float]:
+    """Joint torques M ddq + C dq + G."""
+    m11, m12, m22 = mass_k(P, q2)
+    b1, b2 = bias_k(P, q1, q2, dq1, dq2)
+    return (m11 * ddq1 + m12 * ddq2 + b1, m12 * ddq1 + m22 * ddq2 + b2)
+
+
+# ---------------------------------------------------------------- public NumPy API
+
+
+def _vec(q: ArrayLike, name: str = "q") -> np.ndarray:
+    arr = np.asarray(q, dtype=float)
+    if arr.shape != (2,):
+        raise ValueError(f"{name} must have shape (2,), got {arr.shape}")
+    return arr
+
+
+def forward_kinematics(q: ArrayLike, params: ItbotParams | None = None) -> np.ndarray:
+    """End-effector position (x, y) in metres for joint angles q (rad)."""
+    q = _vec(q)
+    return np.array(fk_k(pack_model(params), q[0], q[1]))
+
+
+def jacobian(q: ArrayLike, params: ItbotParams | None = None) -> np.ndarray:
+    """2x2 Jacobian d(x, y)/dq."""
+    q = _vec(q)
+    return np.array(jacobian_k(pack_model(params), q[0], q[1])).reshape(2, 2)
+
+
+def inverse_kinematics(xy: ArrayLike, elbow: int = 1, params: ItbotParams | None = None) -> np.ndarray:
+    """Joint angles reaching (x, y). elbow=+1 gives theta2 in [0, pi], elbow=-1 theta2 in [-pi, 0].
+
+    Raises UnreachableError when the point lies outside the links' annulus |l1-l2| <= r <= l1+l2.
+    """
+    x, y = _vec(xy, "xy")
+    if elbow not in (1, -1):
+        raise ValueError(f"elbow must be +1 or -1, got {elbow!r}")
+    r = (params or DEFAULT_PARAMS).robot
+    l1, l2 = r.l1, r.l2
+    dist = math.hypot(x, y)
+    c2 = (x * x + y * y - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+    if not math.isfinite(c2) or c2 > 1.0 + 1e-12 or c2 < -1.0 - 1e-12:
+        raise UnreachableError(
+            f"point ({x:.4f}, {y:.4f}) m is unreachable: distance {dist:.4f} m outside "
+            f"[{abs(l1 - l2):.4f}, {l1 + l2:.4f}] m")
+    c2 = min(1.0, max(-1.0, c2))
+    phi2 = -elbow * math.acos(c2)
+    phi1 = math.atan2(y, x) - math.atan2(l2 * math.sin(phi2), l1 + l2 * math.cos(phi2))
+    theta1 = (phi1 - HALF_PI + math.pi) % (2.0 * math.pi) - math.pi
+    return np.array([theta1, phi2 + elbow * math.pi])
+
+
+def mass_matrix(q: ArrayLike, params: ItbotParams | None = None) -> np.ndarray:
+    """Rigid-body joint-space inertia M(q) (kg m^2), without the motors' reflected inertia."""
+    q = _vec(q)
+    m11, m12, m22 = mass_k(pack_model(params, include_rotor=False), q[1])
+    return np.array([[m11, m12], [m12, m22]])
+
+
+def reflected_inertia(params: ItbotParams | None = None) -> np.ndarray:
+    """Diagonal rotor inertia N^2 J_rotor per joint, added to M by plant and (default) controller."""
+    p = params or DEFAULT_PARAMS
+    return np.array([p.joint1.reflected_inertia, p.joint2.reflected_inertia])
+
+
+def coriolis(q: ArrayLike, dq: ArrayLike, params: ItbotParams | None = None) -> np.ndarray:
+    """The Coriolis/centrifugal vector C(q, dq) dq (N m)."""
+    q, dq = _vec(q), _vec(dq, "dq")
+    P = pack_model(params)
+    P[P_G1] = P[P_G2] = 0.0
+    return np.array(bias_k(P, q[0], q[1], dq[0], dq[1]))
+
+
+def coriolis_matrix(q: ArrayLike, dq: ArrayLike, params: ItbotParams | None = None) -> np.ndarray:
+    """C(q, dq) from the Christoffel symbols, the factorisation for which dM/dt - 2C is skew."""
+    q, dq = _vec(q), _vec(dq, "dq")
+    P = pack_model(params)
+    h = P[P_B] * math.sin(q[1] + math.pi)
+    return np.array([[-h * dq[1], -h * (dq[0] + dq[1])], [h * dq[0], 0.0]])
+
+
+def gravity(q: ArrayLike, params: ItbotParams | None = None) -> np.ndarray:
+    """Gravity torques G(q) (N m); zero for horizontal mounting."""
+    q = _vec(q)
+    return np.array(bias_k(pack_model(params), q[0], q[1], 0.0, 0.0))
+
+
+def inverse_dynamics(q: ArrayLike, dq: ArrayLike, ddq: ArrayLike, params: ItbotParams | None = None,
+                     include_rotor: bool = True) -> np.ndarray:
+    """Joint torques needed for accelerations ddq: M ddq + C dq + G."""
+    q, dq, ddq = _vec(q), _vec(dq, "dq"), _vec(ddq, "ddq")
+    return np.array(inverse_dynamics_k(pack_model(params, include_rotor), q[0], q[1], dq[0], dq[1],
+                                       ddq[0], ddq[1]))
+
+
+def forward_dynamics(q: ArrayLike, dq: ArrayLike, tau: ArrayLike, params: ItbotParams | None = None,
+                     include_rotor: bool = True) -> np.ndarray:
+    """Joint accelerations under torques tau: M^-1 (tau - C dq - G)."""
+    q, dq, tau = _vec(q), _vec(dq, "dq"), _vec(tau, "tau")
+    return np.array(forward_dynamics_k(pack_model(params, include_rotor), q[0], q[1], dq[0], dq[1],
+                                       tau[0], tau[1]))
+
+
+def energy(q: ArrayLike, dq: ArrayLike, params: ItbotParams | None = None,
+           include_rotor: bool = True) -> float:
+    """Kinetic plus potential energy (J); conserved in free, frictionless motion."""
+    q, dq = _vec(q), _vec(dq, "dq")
+    P = pack_model(params, include_rotor)
+    m11, m12, m22 = mass_k(P, q[1])
+    kinetic = 0.5 * (m11 * dq[0] ** 2 + 2.0 * m12 * dq[0] * dq[1] + m22 * dq[1] ** 2)
+    phi1 = q[0] + HALF_PI
+    potential = P[P_G1] * math.sin(phi1) + P[P_G2] * math.sin(phi1 + q[1] + math.pi)
+    return float(kinetic + potential)

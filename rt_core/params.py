@@ -1,0 +1,276 @@
+"""Every physical parameter of the iTbot in one frozen structure, with unit and source.
+
+This is the "model" half of a MuJoCo-style model/data split: immutable numbers, validated once,
+then packed into flat float64 vectors (`rt_core.model.pack_model`, `fpga_sim.pack_drive`) that the
+compiled code reads. Nothing else in the project hard-codes a physical constant.
+
+Sources: "paper" = the FBC + DFK iTbot paper (Tables 1-2, sections 2 and 6); "maxon" / "AMC" =
+manufacturer data sheets as quoted in DESIGN.md section 3; "assumption" = not published, chosen by
+us and documented in docs/PARAMETERS.md. Override any value from a TOML file (`load_params`).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+
+def _p(default: Any, unit: str, source: str) -> Any:
+    """A dataclass field carrying its unit and source as metadata."""
+    return field(default=default, metadata={"unit": unit, "source": source})
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """Links, mass properties, mounting, joint ranges and workspace (joint-side quantities)."""
+
+    m1: float = _p(1.79, "kg", "paper Table 1")
+    m2: float = _p(0.65, "kg", "paper Table 1")
+    x1: float = _p(0.26, "m", "paper Table 1 (CoG of link 1 along x in frame {1})")
+    x2: float = _p(0.15, "m", "paper Table 1 (CoG of link 2 along x in frame {2})")
+    z2: float = _p(0.02, "m", "paper Table 1 (along the joint axis; no planar effect)")
+    l1: float = _p(0.30, "m", "assumption (l1 + l2 = 0.55 m reach, l1 > x1)")
+    l2: float = _p(0.25, "m", "assumption (l1 + l2 = 0.55 m reach)")
+    I1: float = _p(math.nan, "kg*m^2", "assumption: slender rod m1*l1^2/12 when NaN")
+    I2: float = _p(math.nan, "kg*m^2", "assumption: slender rod m2*l2^2/12 when NaN")
+    g: float = _p(9.81, "m/s^2", "standard gravity")
+    mounting: str = _p("vertical", "-", "assumption (paper: mountable horizontally or vertically)")
+    q1_min: float = _p(math.radians(-85.0), "rad", "paper section 2 (joint 1 range +-85 deg)")
+    q1_max: float = _p(math.radians(85.0), "rad", "paper section 2")
+    q2_min: float = _p(math.radians(-180.0), "rad", "paper section 2 (joint 2 range +-180 deg)")
+    q2_max: float = _p(math.radians(180.0), "rad", "paper section 2")
+    dq1_max: float = _p(2.5, "rad/s", "assumption (therapy speeds; 2.5 rad/s joint = 2390 rpm motor)")
+    dq2_max: float = _p(2.5, "rad/s", "assumption")
+    ws_x_min: float = _p(-0.55, "m", "paper Fig. 2 (horizontal reach +-0.55 m)")
+    ws_x_max: float = _p(0.55, "m", "paper Fig. 2")
+    ws_y_min: float = _p(0.10, "m", "paper Fig. 2 (vertical +0.10 to +0.55 m)")
+    ws_y_max: float = _p(0.55, "m", "paper Fig. 2")
+
+    @property
+    def inertia1(self) -> float:
+        """Link-1 inertia about its CoG (kg*m^2), slender rod unless set explicitly."""
+        return self.m1 * self.l1**2 / 12.0 if math.isnan(self.I1) else self.I1
+
+    @property
+    def inertia2(self) -> float:
+        """Link-2 inertia about its CoG (kg*m^2), slender rod unless set explicitly."""
+        return self.m2 * self.l2**2 / 12.0 if math.isnan(self.I2) else self.I2
+
+    @property
+    def vertical(self) -> bool:
+        return self.mounting == "vertical"
+
+
+@dataclass(frozen=True)
+class JointDriveParams:
+    """One joint's actuator chain: motor, gearbox, friction and its current limits."""
+
+    kt: float = _p(0.0369, "N*m/A", "maxon EC 45 flat 70 W 24 V data sheet")
+    resistance: float = _p(0.608, "ohm", "maxon EC 45 flat 70 W (terminal resistance)")
+    inductance: float = _p(0.463e-3, "H", "maxon EC 45 flat 70 W (terminal inductance)")
+    rotor_inertia: float = _p(181e-7, "kg*m^2", "maxon EC 45 flat 70 W (181 g*cm^2)")
+    pole_pairs: int = _p(8, "-", "maxon EC 45 flat")
+    nominal_current: float = _p(3.21, "A", "maxon EC 45 flat 70 W (70 W on joint 1: assumption)")
+    gear_ratio: float = _p(100.0, "-", "paper section 2 (Harmonic Drive 100:1)")
+    gear_efficiency: float = _p(0.7, "-", "assumption (Harmonic Drive typical)")
+    viscous_friction: float = _p(0.02, "N*m*s/rad", "assumption (joint side, small)")
+    coulomb_friction: float = _p(0.03, "N*m", "assumption (joint side, small)")
+    current_limit_cont: float = _p(6.0, "A", "AMC ZB12A8 continuous current")
+    current_limit_peak: float = _p(12.0, "A", "AMC ZB12A8 peak current")
+    direction: int = _p(1, "-", "wiring sign: +1 or -1 (assumption +1)")
+
+    @property
+    def halls_per_motor_rev(self) -> int:
+        """6 hall states per electrical turn times the pole pairs (48 for the EC 45 flat)."""
+        return 6 * self.pole_pairs
+
+    @property
+    def counts_per_joint_rev(self) -> float:
+        return self.halls_per_motor_rev * self.gear_ratio
+
+    @property
+    def rad_per_count(self) -> float:
+        """Joint angle per hall count (1.309 mrad for 48 x 100)."""
+        return 2.0 * math.pi / self.counts_per_joint_rev
+
+    @property
+    def reflected_inertia(self) -> float:
+        """Rotor inertia seen at the joint, N^2 * J_rotor (kg*m^2)."""
+        return self.gear_ratio**2 * self.rotor_inertia
+
+    @property
+    def torque_per_amp(self) -> float:
+        """Joint torque per motor ampere through gearbox and efficiency (N*m/A)."""
+        return self.kt * self.gear_ratio * self.gear_efficiency
+
+
+JOINT2_DEFAULTS = dict(
+    kt=0.051,  # derived from maxon 339281 data, see _JOINT2_SOURCES
+    resistance=4.8,
+    inductance=2.0e-3,
+    rotor_inertia=92.5e-7,
+    nominal_current=1.01,
+    current_limit_cont=1.01,
+    current_limit_peak=4.97,
+)
+_JOINT2_SOURCES = {
+    "kt": "derived from maxon EC 45 flat 30 W 24 V (339281)",
+    "resistance": "derived from maxon 339281",
+    "inductance": "assumption (not verified)",
+    "rotor_inertia": "assumption (92.5 g*cm^2, unverified)",
+    "nominal_current": "maxon 339281",
+    "current_limit_cont": "motor nominal current (protects the 30 W motor; amplifier allows 6 A)",
+    "current_limit_peak": "motor stall current 4.97 A (amplifier allows 12 A)",
+}
+
+
+@dataclass(frozen=True)
+class AmplifierParams:
+    """The ZB12A8 amplifier and the FPGA current loop that commands it."""
+
+    bus_voltage: float = _p(24.0, "V", "DESIGN.md section 3 (ZB12A8 20-80 V, bus 24 V)")
+    peak_time: float = _p(2.0, "s", "AMC ZB12A8 (peak current for 2 s, then fold back)")
+    current_loop_bandwidth: float = _p(500.0, "Hz", "assumption (PI designed by pole-zero cancellation)")
+    current_noise: float = _p(0.0, "A", "assumption: std of measured-current noise (0 = exact)")
+
+
+@dataclass(frozen=True)
+class TimingParams:
+    """Loop periods of the FPGA and RT tiers."""
+
+    fpga_dt: float = _p(50e-6, "s", "paper section 6 (FPGA current loop every 50 us)")
+    rt_dt: float = _p(1e-3, "s", "paper (RT loop 1 kHz)")
+
+    @property
+    def substeps(self) -> int:
+        """FPGA substeps per RT period (20)."""
+        return int(round(self.rt_dt / self.fpga_dt))
+
+
+@dataclass(frozen=True)
+class ItbotParams:
+    """The whole machine. Immutable; derive variants with `dataclasses.replace` or a TOML file."""
+
+    robot: RobotParams = field(default_factory=RobotParams)
+    joint1: JointDriveParams = field(default_factory=JointDriveParams)
+    joint2: JointDriveParams = field(default_factory=lambda: JointDriveParams(**JOINT2_DEFAULTS))
+    amplifier: AmplifierParams = field(default_factory=AmplifierParams)
+    timing: TimingParams = field(default_factory=TimingParams)
+
+    @property
+    def joints(self) -> tuple[JointDriveParams, JointDriveParams]:
+        return (self.joint1, self.joint2)
+
+    def __post_init__(self) -> None:
+        validate_params(self)
+
+
+class ParamError(ValueError):
+    """A parameter set or parameter file that cannot describe a real machine."""
+
+
+_SECTIONS = ("robot", "joint1", "joint2", "amplifier", "timing")
+_NONNEGATIVE = {"viscous_friction", "coulomb_friction", "current_noise", "z2"}
+_ANY_SIGN = {"q1_min", "q1_max", "q2_min", "q2_max", "ws_x_min", "ws_x_max", "ws_y_min", "ws_y_max"}
+
+
+def validate_params(p: ItbotParams) -> None:
+    """Raise ParamError naming the section, field and value of the first impossible entry."""
+    for section in _SECTIONS:
+        obj = getattr(p, section)
+        for f in fields(obj):
+            value = getattr(obj, f.name)
+            where = f"[{section}] {f.name} = {value!r}"
+            if f.name == "mounting":
+                if value not in ("vertical", "horizontal"):
+                    raise ParamError(f"{where}: must be 'vertical' or 'horizontal'")
+                continue
+            if f.name == "direction":
+                if value not in (1, -1):
+                    raise ParamError(f"{where}: must be +1 or -1")
+                continue
+            if f.name in ("I1", "I2") and isinstance(value, float) and math.isnan(value):
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ParamError(f"{where}: must be a number")
+            if not math.isfinite(value):
+                raise ParamError(f"{where}: must be finite")
+            if f.name in _ANY_SIGN:
+                continue
+            if f.name in _NONNEGATIVE:
+                if value < 0:
+                    raise ParamError(f"{where}: must be >= 0")
+            elif value <= 0:
+                raise ParamError(f"{where}: must be > 0")
+    r = p.robot
+    if not (r.q1_min < r.q1_max and r.q2_min < r.q2_max):
+        raise ParamError("[robot] joint limits: each q_min must be below its q_max")
+    if not (r.ws_x_min < r.ws_x_max and r.ws_y_min < r.ws_y_max):
+        raise ParamError("[robot] workspace: each minimum must be below its maximum")
+    for name in ("joint1", "joint2"):
+        j = getattr(p, name)
+        if j.gear_efficiency > 1.0:
+            raise ParamError(f"[{name}] gear_efficiency = {j.gear_efficiency}: must be <= 1")
+        if j.current_limit_peak < j.current_limit_cont:
+            raise ParamError(f"[{name}] current_limit_peak must be >= current_limit_cont")
+    ratio = p.timing.rt_dt / p.timing.fpga_dt
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ParamError(f"[timing] rt_dt / fpga_dt = {ratio}: must be a whole number >= 1")
+
+
+def with_overrides(base: ItbotParams, overrides: dict[str, dict[str, Any]]) -> ItbotParams:
+    """Return `base` with `{section: {field: value}}` applied; unknown names are a ParamError."""
+    sections = {}
+    for section, values in overrides.items():
+        if section not in _SECTIONS:
+            raise ParamError(f"unknown section [{section}]; valid: {', '.join(_SECTIONS)}")
+        if not isinstance(values, dict):
+            raise ParamError(f"[{section}] must be a table of key = value")
+        obj = getattr(base, section)
+        valid = {f.name: f for f in fields(obj)}
+        for key, value in values.items():
+            if key not in valid:
+                raise ParamError(f"unknown key [{section}] {key}; valid: {', '.join(sorted(valid))}")
+            default = valid[key].default
+            if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+                values = {**values, key: float(value)}
+        sections[section] = replace(obj, **values)
+    return replace(base, **sections)
+
+
+def load_params(path: str | Path | None = None, base: ItbotParams | None = None) -> ItbotParams:
+    """Parameters from a TOML file of overrides (sections as in `ItbotParams`), or the defaults."""
+    base = base or ItbotParams()
+    if path is None:
+        return base
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise ParamError(f"cannot read parameter file {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamError(f"parameter file {path} is not valid TOML: {exc}") from None
+    try:
+        return with_overrides(base, data)
+    except TypeError as exc:
+        raise ParamError(f"parameter file {path}: {exc}") from None
+
+
+def describe_params(p: ItbotParams | None = None) -> list[tuple[str, str, Any, str, str]]:
+    """Rows (section, name, value, unit, source) for documentation and `itbot params`."""
+    p = p or ItbotParams()
+    rows = []
+    for section in _SECTIONS:
+        obj = getattr(p, section)
+        for f in fields(obj):
+            source = f.metadata.get("source", "")
+            if section == "joint2" and f.name in _JOINT2_SOURCES:
+                source = _JOINT2_SOURCES[f.name]
+            rows.append((section, f.name, getattr(obj, f.name), f.metadata.get("unit", ""), source))
+    return rows
+
+
+DEFAULT_PARAMS = ItbotParams()
