@@ -24,7 +24,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     rows = describe_params(params)
     if args.json:
-        print(json.dumps([dict(zip(("section", "name", "value", "unit", "source"), r)) for r in rows]))
+        keys = ("section", "name", "value", "unit", "source")
+        print(json.dumps([dict(zip(keys, r, strict=True)) for r in rows]))
         return 0
     for section, name, value, unit, source in rows:
         print(f"[{section}] {name:<22} {value!s:<22} {unit:<11} {source}")

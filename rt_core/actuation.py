@@ -1,0 +1,46 @@
+"""Joint torque <-> motor current through the gearbox, shared by the RT step and every plant.
+
+The FPGA tier's current loop and a CAN drive's torque mode both want the motor side; the controller
+works in joint torque. `pack_actuation` holds what the conversion needs so that it is written once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rt_core.jit import njit
+from rt_core.params import DEFAULT_PARAMS, ItbotParams
+
+A_TPA1 = 0  # joint-1 torque per motor ampere, kt * N * efficiency (N m / A)
+A_TPA2 = 1
+A_DIR1 = 2  # wiring direction, +1 or -1
+A_DIR2 = 3
+A_IMAX1 = 4  # peak current limit (A)
+A_IMAX2 = 5
+A_TAUMAX1 = 6  # joint torque at the peak current limit (N m)
+A_TAUMAX2 = 7
+A_SIZE = 8
+
+
+def pack_actuation(params: ItbotParams | None = None) -> np.ndarray:
+    """Conversion constants of both joints as the flat vector the kernels read."""
+    p = params or DEFAULT_PARAMS
+    A = np.zeros(A_SIZE)
+    for k, j in enumerate(p.joints):
+        A[A_TPA1 + k] = j.torque_per_amp
+        A[A_DIR1 + k] = j.direction
+        A[A_IMAX1 + k] = j.current_limit_peak
+        A[A_TAUMAX1 + k] = j.current_limit_peak * j.torque_per_amp
+    return A
+
+
+@njit
+def torque_to_current_k(A: np.ndarray, tau1: float, tau2: float) -> tuple[float, float]:
+    """Motor current setpoints (A, motor sign) for joint torques (N m); not limited here."""
+    return (A[A_DIR1] * tau1 / A[A_TPA1], A[A_DIR2] * tau2 / A[A_TPA2])
+
+
+@njit
+def current_to_torque_k(A: np.ndarray, i1: float, i2: float) -> tuple[float, float]:
+    """Joint torques (N m) produced by motor currents (A, motor sign)."""
+    return (A[A_DIR1] * i1 * A[A_TPA1], A[A_DIR2] * i2 * A[A_TPA2])
