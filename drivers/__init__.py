@@ -1,1 +1,124 @@
 """Plant backends implementing rt_core.plant.Plant, looked up by name and imported lazily."""
+
+from __future__ import annotations
+
+import importlib
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rt_core.plant import Plant, PlantError
+
+# name -> (module, class). Adding a backend is one line here plus its module; the module is imported
+# only when the backend is opened, so `virtual` never loads python-can and `can` never loads numba.
+PLANTS: dict[str, tuple[str, str]] = {
+    "virtual": ("drivers.virtual", "VirtualPlant"),
+    "fpga": ("drivers.fpga", "FpgaProcessPlant"),
+}
+
+
+@dataclass(frozen=True)
+class Option:
+    """One backend option: its default, a one-line help and a check that returns the clean value
+    or raises TypeError/ValueError with a message naming what is expected."""
+
+    default: Any
+    help: str
+    check: Callable[[Any], Any]
+
+
+def available_plants() -> tuple[str, ...]:
+    """Names accepted by `open_plant`."""
+    return tuple(PLANTS)
+
+
+def plant_class(kind: str) -> type[Plant]:
+    """The backend class registered as `kind` (imports its module)."""
+    if kind not in PLANTS:
+        raise PlantError(f"unknown plant kind {kind!r}; valid kinds: {', '.join(PLANTS)}")
+    module_name, class_name = PLANTS[kind]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise PlantError(f"plant {kind!r} is not usable here: {exc}") from exc
+    return getattr(module, class_name)
+
+
+def describe_options(kind: str) -> str:
+    """`name (default): help` lines of a backend's options, for error messages and --help."""
+    opts = plant_class(kind).OPTIONS
+    return "\n".join(f"  {name} (default {o.default!r}): {o.help}" for name, o in opts.items())
+
+
+def open_plant(kind: str, **options: Any) -> Plant:
+    """Construct the backend `kind` with validated options. No I/O yet: call `open()` (or use the
+    plant as a context manager) to connect and enable; `open()` is a no-op if already open."""
+    cls = plant_class(kind)
+    valid = cls.OPTIONS
+    clean = {}
+    for name, value in options.items():
+        if name not in valid:
+            raise PlantError(f"unknown option {name!r} for plant {kind!r}; valid options:\n"
+                             f"{describe_options(kind)}")
+        try:
+            clean[name] = valid[name].check(value)
+        except (TypeError, ValueError) as exc:
+            raise PlantError(f"plant {kind!r} option {name}={value!r}: {exc}; valid options:\n"
+                             f"{describe_options(kind)}") from None
+    for name, o in valid.items():
+        clean.setdefault(name, o.default)
+    return cls(**clean)
+
+
+# ------------------------------------------------------------------ option checks shared by backends
+
+
+def check_float(lo: float = -math.inf, hi: float = math.inf) -> Callable[[Any], float]:
+    """A finite real number in [lo, hi] (ints accepted, bools not)."""
+    def check(value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TypeError("expected a number")
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise ValueError(f"expected a finite number in [{lo}, {hi}]")
+        return float(value)
+    return check
+
+
+def check_vec2(value: Any) -> tuple[float, float]:
+    """Two finite numbers (list or tuple), e.g. a joint vector."""
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise TypeError("expected two numbers, e.g. [0.1, -0.2]")
+    return (check_float()(value[0]), check_float()(value[1]))
+
+
+def check_bool(value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise TypeError("expected true or false")
+    return value
+
+
+def check_optional_path(value: Any) -> str | None:
+    """None or a path to an existing file."""
+    if value is None:
+        return None
+    if not isinstance(value, (str, Path)):
+        raise TypeError("expected a file path")
+    if not Path(value).is_file():
+        raise ValueError(f"no such file: {value}")
+    return str(value)
+
+
+def check_params(value: Any) -> Any:
+    """None (defaults), an ItbotParams, or a TOML file of overrides (loaded and validated now)."""
+    from rt_core.params import ItbotParams, ParamError, load_params
+
+    if value is None or isinstance(value, ItbotParams):
+        return value
+    if not isinstance(value, (str, Path)):
+        raise TypeError("expected an ItbotParams or a TOML file path")
+    try:
+        return load_params(value)
+    except ParamError as exc:
+        raise ValueError(str(exc)) from None

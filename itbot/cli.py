@@ -13,17 +13,25 @@ import sys
 from collections.abc import Sequence
 
 # name -> module holding register(); the order is the order of `itbot --help`.
-COMMANDS = ("sim", "reproduce", "params", "rt", "fpga", "hmi", "bench", "export", "keys")
+COMMANDS = ("demo", "sim", "reproduce", "params", "rt", "fpga", "hmi", "bench", "export", "keys")
 
 
 class CliError(Exception):
     """A user error: printed as one line on stderr, exit status 2, nothing written."""
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """argparse prints usage plus the error; scripts want one line and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrorParser(
         prog="itbot", description="iTbot real-time controller runtime (FBC + DFK).")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True,
+                                parser_class=OneLineErrorParser)
     for name in COMMANDS:
         try:
             module = importlib.import_module(f"itbot.commands.{name}")

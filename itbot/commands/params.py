@@ -9,6 +9,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("params", help="list physical parameters (unit, source); validate a TOML file")
     p.add_argument("--config", metavar="FILE", help="TOML file of overrides to validate and show")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--markdown", action="store_true", help="print the Markdown table of docs/PARAMETERS.md")
     p.set_defaults(handler=run)
 
 
@@ -27,6 +28,18 @@ def run(args: argparse.Namespace) -> int:
         keys = ("section", "name", "value", "unit", "source")
         print(json.dumps([dict(zip(keys, r, strict=True)) for r in rows]))
         return 0
+    if args.markdown:
+        print(markdown(rows), end="")
+        return 0
     for section, name, value, unit, source in rows:
         print(f"[{section}] {name:<22} {value!s:<22} {unit:<11} {source}")
     return 0
+
+
+def markdown(rows: list) -> str:
+    """The parameter table as committed in docs/PARAMETERS.md (a test keeps the two equal)."""
+    lines = ["| section | name | default | unit | source |", "|---|---|---|---|---|"]
+    for section, name, value, unit, source in rows:
+        shown = f"{value:.6g}" if isinstance(value, float) else str(value)
+        lines.append(f"| {section} | {name} | {shown} | {unit} | {source} |")
+    return "\n".join(lines) + "\n"

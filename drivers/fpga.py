@@ -1,0 +1,297 @@
+"""`fpga`: the RT side of the FPGA-sim process (`itbot fpga`), over a ZeroMQ DEALER socket.
+
+Socket choice: DEALER to the process's ROUTER. Plain REQ wedges in its send/receive state machine
+as soon as one reply is lost (process killed or frozen); REQ with REQ_RELAXED + REQ_CORRELATE
+recovers but hides the correlation. DEALER has no state machine: every cycle sends one request
+tagged with a sequence number and waits at most `budget_s` for the reply carrying that number;
+replies to older requests (which arrive after a freeze) are discarded, so a late sample is never
+mistaken for a fresh one. With IMMEDIATE set, a request is refused at once while no process is
+connected instead of queueing up for a later one; LINGER 0 makes close() instant.
+
+The wait uses the socket's file descriptor with `select` (microsecond timeout) because zmq_poll
+counts in whole milliseconds, too coarse for a 0.5 ms budget. Requests are packed with a fixed
+struct (valid msgpack) into a preallocated buffer; only the reply is decoded with msgpack.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import math
+import select
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+import weakref
+from typing import Any
+
+import numpy as np
+
+from drivers import Option, check_bool, check_float, check_optional_path, check_params, check_vec2
+from rt_core.actuation import pack_actuation, torque_to_current_k
+from rt_core.params import ItbotParams, load_params
+from rt_core.plant import (
+    EFFORT_CURRENT,
+    FAULT_NONE,
+    FAULT_REJECTED,
+    SENS_COUNT1,
+    SENS_EFFORT1,
+    SENS_EFFORT_KIND,
+    SENS_FAULT,
+    SENS_FRESH,
+    SENS_FX,
+    SENS_Q1,
+    SENS_STATUS1,
+    SENS_T,
+    SENS_TRUE_DQ1,
+    SENS_TRUE_Q1,
+    STATUS_OPERATION_ENABLED,
+    Plant,
+    PlantError,
+    new_sensors,
+)
+
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:5557"  # same default as fpga_sim.process (not imported: no numba here)
+
+# {"seq": uint64, "i_ref": [float64, float64]} in msgpack, written in place every cycle.
+_REQUEST = struct.Struct(">5sBQ6sBBdBd")
+_REQUEST_HEAD = (b"\x82\xa3seq", 0xCF)
+_REQUEST_MID = (b"\xa5i_ref", 0x92, 0xCB)
+
+
+def _check_endpoint(value: Any) -> str | None:
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value.startswith(("tcp://", "ipc://")):
+        raise ValueError("expected a ZeroMQ endpoint such as tcp://127.0.0.1:5557 or ipc:///tmp/fpga.sock")
+    return value
+
+
+class FpgaProcessPlant(Plant):
+    """A plant in another process. `exchange` never blocks longer than `budget_s` (plus the cost of
+    one send and one decode); a missing reply is reported as sensors[SENS_FRESH] = 0."""
+
+    kind = "fpga"
+    OPTIONS = {
+        "endpoint": Option(None, f"FPGA-sim endpoint; default {DEFAULT_ENDPOINT}, or a private ipc socket "
+                           "in a temporary directory when spawn=true", _check_endpoint),
+        "budget_s": Option(0.5e-3, "longest wait for the reply in one exchange (s)", check_float(0.0, 1.0)),
+        "spawn": Option(False, "start `itbot fpga` as a child process and stop it on close", check_bool),
+        "config": Option(None, "TOML parameter file for the spawned process (spawn=true only)",
+                         check_optional_path),
+        "params": Option(None, "ItbotParams or TOML file for the torque -> current conversion on the RT "
+                         "side; None: the spawned process's config, else the defaults", check_params),
+        "q0": Option(None, "reset the plant to these joint angles (rad) on open; None continues the "
+                     "process's current state", lambda v: None if v is None else check_vec2(v)),
+        "open_timeout_s": Option(120.0, "how long open() waits for the process to answer (s); a first "
+                                 "run compiles the emulation", check_float(0.1, 3600.0)),
+    }
+
+    def __init__(self, endpoint: str | None = None, budget_s: float = 0.5e-3, spawn: bool = False,
+                 config: str | None = None, params: ItbotParams | None = None,
+                 q0: tuple[float, float] | None = None, open_timeout_s: float = 120.0) -> None:
+        super().__init__()
+        if config is not None and not spawn:
+            raise PlantError("fpga plant: option config applies to a spawned process only (spawn=true); "
+                             "otherwise pass --config to `itbot fpga`")
+        if params is None:
+            params = load_params(config)
+        self._A = pack_actuation(params)
+        self._tmpdir: str | None = None
+        self.endpoint = endpoint or ("" if spawn else DEFAULT_ENDPOINT)  # spawn: private socket at open()
+        self.budget_ns = int(round(budget_s * 1e9))
+        self._spawn, self._config, self._q0 = spawn, config, q0
+        self._open_timeout = open_timeout_s
+        self.process: subprocess.Popen | None = None
+        self.info: dict[str, Any] = {}
+        self._seq = 0
+        self._buf = bytearray(_REQUEST.size)
+        self._rpc = (math.nan, math.nan)
+        self._counters = {"exchanges": 0, "fresh": 0, "timeouts": 0, "send_refused": 0, "stale": 0,
+                          "rejected": 0, "bad_replies": 0}
+        self._sock: Any = None
+        self._ctx: Any = None
+        self._finalizer: Any = None
+
+    # ---------------------------------------------------------------- open / close
+
+    def _open(self) -> None:
+        import zmq
+
+        torque_to_current_k(self._A, 0.0, 0.0)  # load the compiled conversion before the first cycle
+        try:
+            if self._spawn:
+                self._start_process()
+            self._ctx = zmq.Context()
+            sock = self._ctx.socket(zmq.DEALER)
+            for opt, value in ((zmq.LINGER, 0), (zmq.IMMEDIATE, 1), (zmq.SNDHWM, 100), (zmq.RCVHWM, 100),
+                               (zmq.RECONNECT_IVL, 10), (zmq.RECONNECT_IVL_MAX, 200)):
+                sock.setsockopt(opt, value)
+            try:
+                sock.connect(self.endpoint)
+            except zmq.ZMQError as exc:
+                sock.close()
+                raise PlantError(f"fpga plant: cannot connect to {self.endpoint}: {exc}") from None
+            self._sock = sock
+            self._fd = sock.getsockopt(zmq.FD)
+            request = {"cmd": "status"} if self._q0 is None else {"cmd": "reset", "q0": list(self._q0)}
+            reply = self._handshake(request)
+            rpc = reply["info"]["rad_per_count"]
+            self._rpc = (float(rpc[0]), float(rpc[1]))
+            self.info = reply["info"]
+        except BaseException:
+            self._close()
+            raise
+
+    def _start_process(self) -> None:
+        if not self.endpoint:
+            self._tmpdir = tempfile.mkdtemp(prefix="itbot-fpga-")
+            self.endpoint = f"ipc://{self._tmpdir}/fpga.sock"
+        cmd = [sys.executable, "-m", "itbot", "fpga", "--endpoint", self.endpoint]
+        if self._config:
+            cmd += ["--config", self._config]
+        self.process = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
+        # A child that outlives a crashed RT process is stopped by PR_SET_PDEATHSIG; on a normal
+        # exit without close() this finalizer stops it.
+        self._finalizer = weakref.finalize(self, _stop_process, self.process)
+
+    def _handshake(self, request: dict[str, Any]) -> dict[str, Any]:
+        """Send `request` until the process answers it (it may still be starting or compiling)."""
+        import msgpack
+        import zmq
+
+        sock = self._sock
+        deadline = time.monotonic() + self._open_timeout
+        while True:
+            if self.process is not None and self.process.poll() is not None:
+                raise PlantError(f"fpga plant: the spawned FPGA-sim process exited with code "
+                                 f"{self.process.returncode} before answering on {self.endpoint}")
+            self._seq += 1
+            try:
+                sock.send(msgpack.packb({"seq": self._seq, **request}), zmq.NOBLOCK)
+            except zmq.Again:  # not connected yet
+                time.sleep(0.05)
+            else:
+                until = time.monotonic() + 0.5
+                while (left := until - time.monotonic()) > 0 and sock.poll(left * 1e3):
+                    reply = msgpack.unpackb(sock.recv(), raw=False)
+                    if isinstance(reply, dict) and reply.get("seq") == self._seq:
+                        if not reply.get("ok"):
+                            raise PlantError(f"fpga plant: the process refused {request}: "
+                                             f"{reply.get('error')}")
+                        return reply
+            if time.monotonic() > deadline:
+                raise PlantError(f"fpga plant: no FPGA-sim process answered on {self.endpoint} within "
+                                 f"{self._open_timeout:g} s; start one with `itbot fpga --endpoint "
+                                 f"{self.endpoint}` or use spawn=true")
+
+    def _close(self) -> None:
+        """Best effort: command zero current for one period, then release socket and process."""
+        if self._sock is not None:
+            if self.is_open:
+                with contextlib.suppress(Exception):
+                    self.exchange(np.zeros(2), new_sensors())
+            self._sock.close(linger=0)
+            self._sock = None
+        if self._ctx is not None:
+            self._ctx.term()
+            self._ctx = None
+        if self._finalizer is not None:
+            self._finalizer()
+        if self._tmpdir is not None:
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+    # ---------------------------------------------------------------- the cycle
+
+    def exchange(self, tau: np.ndarray, sensors: np.ndarray) -> None:
+        if self._sock is None:
+            self._require_open()
+        import zmq
+
+        c = self._counters
+        c["exchanges"] += 1
+        self._seq += 1
+        seq = self._seq
+        i1, i2 = torque_to_current_k(self._A, tau[0], tau[1])
+        _REQUEST.pack_into(self._buf, 0, *_REQUEST_HEAD, seq, *_REQUEST_MID, i1, 0xCB, i2)
+        sensors[SENS_FRESH] = 0.0
+        try:
+            self._sock.send(self._buf, zmq.NOBLOCK, copy=True)
+        except zmq.Again:  # no process connected (IMMEDIATE) or its queue is full
+            c["send_refused"] += 1
+            return
+        deadline = time.perf_counter_ns() + self.budget_ns
+        sock, fd = self._sock, self._fd
+        while True:
+            while sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+                try:
+                    raw = sock.recv(zmq.NOBLOCK)
+                except zmq.Again:
+                    break
+                if self._accept(raw, seq, sensors):
+                    return
+            remaining = deadline - time.perf_counter_ns()
+            if remaining <= 0:
+                c["timeouts"] += 1
+                return
+            select.select((fd,), (), (), remaining * 1e-9)
+
+    def _accept(self, raw: bytes, seq: int, sensors: np.ndarray) -> bool:
+        """Decode one reply; fill `sensors` and return True if it answers request `seq`."""
+        import msgpack
+
+        c = self._counters
+        try:
+            r = msgpack.unpackb(raw, raw=False)
+            rseq = r["seq"]
+            if rseq != seq:
+                c["stale" if isinstance(rseq, int) and rseq < seq else "bad_replies"] += 1
+                return False
+            if not r["ok"]:
+                c["rejected"] += 1
+                sensors[SENS_FAULT] = FAULT_REJECTED
+                return True
+            counts, cur, force, q, dq = r["counts"], r["i"], r["f"], r["q"], r["dq"]
+            for k in (0, 1):
+                sensors[SENS_COUNT1 + k] = counts[k]
+                sensors[SENS_Q1 + k] = (counts[k] + 0.5) * self._rpc[k]
+                sensors[SENS_EFFORT1 + k] = cur[k]
+                sensors[SENS_FX + k] = force[k]
+                sensors[SENS_STATUS1 + k] = STATUS_OPERATION_ENABLED
+                sensors[SENS_TRUE_Q1 + k] = q[k]
+                sensors[SENS_TRUE_DQ1 + k] = dq[k]
+            sensors[SENS_T] = r["t"]
+        except (ValueError, TypeError, KeyError, IndexError, msgpack.UnpackException):
+            c["bad_replies"] += 1
+            return False
+        sensors[SENS_EFFORT_KIND] = EFFORT_CURRENT
+        sensors[SENS_FAULT] = FAULT_NONE
+        sensors[SENS_FRESH] = 1.0
+        c["fresh"] += 1
+        return True
+
+    def stats(self) -> dict[str, float]:
+        """Exchanges, fresh samples, timeouts, refused sends, stale/bad/rejected replies."""
+        return dict(self._counters)
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGTERM when the parent thread dies (Linux)."""
+    with contextlib.suppress(Exception):
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _stop_process(proc: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL after 5 s; always reaps the child."""
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()

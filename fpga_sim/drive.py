@@ -1,0 +1,168 @@
+"""Packed constants, state and measurement layouts of the FPGA tier (the "model" and "data" halves).
+
+`pack_drive` turns the actuator parameters into the flat vector D the kernels read, with every
+derived quantity (discretised electrics, PI gains, limits in substeps) computed once here rather
+than per substep. `new_state` makes the mutable vector X. The `D_*`, `X_*` and `M_*` indices are
+compile-time constants in `fpga_sim.kernel`. Per-joint entries come in pairs: joint 2 sits at the
+joint-1 index + 1, so kernels address them as `D[D_KP1 + k]`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from rt_core.params import DEFAULT_PARAMS, ItbotParams
+
+FRICTION_V_EPS = 1e-3
+"""Coulomb regularisation speed (rad/s, joint side); see `D_VEPS`. Not a machine parameter: a
+numerical choice, small enough that friction reaches 99.5 % of its level at 10 mrad/s (under one
+hall count per ms) and large enough that its slope Fc / v_eps stays far inside the explicit
+stability limit 2 M / fpga_dt (30 N m s/rad against > 4000)."""
+
+# ---- D: drive constants. Per joint (joint 1 at the index, joint 2 at index + 1):
+D_KP1 = 0  # PI proportional gain (V/A): v = KP e + s, s += KI h e; see _pi_gains
+D_KP2 = 1
+D_KI1 = 2  # PI integral gain (V/(A s))
+D_KI2 = 3
+D_AD1 = 4  # exact ZOH pole of the R-L electrics over one substep, exp(-R h / L)
+D_AD2 = 5
+D_AVG1 = 6  # mean over a substep of the decaying part of the current, (1 - AD) L / (R h)
+D_AVG2 = 7
+D_INVR1 = 8  # 1 / R (1/ohm)
+D_INVR2 = 9
+D_KE1 = 10  # back-EMF constant (V s/rad), equal to kt in SI units
+D_KE2 = 11
+D_KT1 = 12  # motor torque constant (N m/A)
+D_KT2 = 13
+D_N1 = 14  # gear ratio (motor turns per joint turn)
+D_N2 = 15
+D_ETA1 = 16  # constant gear efficiency: joint torque = DIR eta N kt i whichever way power flows
+D_ETA2 = 17
+D_ICONT1 = 18  # continuous current limit (A)
+D_ICONT2 = 19
+D_IPEAK1 = 20  # peak current limit (A), available for peak_time then folded back to continuous
+D_IPEAK2 = 21
+D_BV1 = 22  # viscous friction, joint side (N m s/rad)
+D_BV2 = 23
+D_FC1 = 24  # Coulomb friction level, joint side (N m)
+D_FC2 = 25
+D_DIR1 = 26  # wiring direction +1 / -1: motor angle = DIR N q, joint torque = DIR eta N kt i
+D_DIR2 = 27
+D_RES1 = 28  # joint angle per hall count, 2 pi / (6 pole_pairs N) (rad)
+D_RES2 = 29
+# ---- shared:
+D_VBUS = 30  # bus voltage; the applied voltage is clipped to +-VBUS (V)
+D_TPEAK = 31  # peak-current time budget, in substeps (whole number)
+D_VEPS = 32  # Coulomb regularisation speed FRICTION_V_EPS (rad/s)
+D_NOISE = 33  # std of the measured-current noise (A); 0 = exact samples
+D_DT = 34  # FPGA substep fpga_dt (s)
+D_NSUB = 35  # substeps per RT period (whole number)
+D_SIZE = 36
+
+# ---- X: mutable state (float64). Per joint as above:
+X_Q1 = 0  # joint angles (rad), controller coordinates
+X_Q2 = 1
+X_DQ1 = 2  # joint velocities (rad/s)
+X_DQ2 = 3
+X_I1 = 4  # motor currents (A, motor sign)
+X_I2 = 5
+X_S1 = 6  # PI integrator (V), bounded by +-VBUS (anti-windup)
+X_S2 = 7
+X_PK1 = 8  # peak-current timer: substeps spent above the continuous limit, net of recovery
+X_PK2 = 9
+X_FOLD1 = 10  # 1.0 while the limit is folded back to continuous, else 0.0
+X_FOLD2 = 11
+X_NSTEP = 12  # substeps done since new_state (whole number; virtual time = NSTEP * DT exactly)
+X_DT = 13  # fpga_dt (s), kept in the state for ideal_step_period, which receives no D
+X_SIZE = 14
+
+# ---- M: measurement written at the end of each period.
+M_COUNT1 = 0  # hall counts, floor(DIR q / RES) since homing at q = 0 (whole numbers)
+M_COUNT2 = 1
+M_I1 = 2  # measured motor current at the end of the period (A, motor sign, noise included)
+M_I2 = 3
+M_V1 = 4  # voltage applied during the last substep (V)
+M_V2 = 5
+M_FX = 6  # handle force sensor, base frame (N) = f_ext
+M_FY = 7
+M_VSAT1 = 8  # 1.0 if the voltage saturated at +-VBUS in any substep of the period
+M_VSAT2 = 9
+M_ISAT1 = 10  # 1.0 if the current setpoint was clamped (peak or folded-back limit) in the period
+M_ISAT2 = 11
+M_FOLD1 = 12  # 1.0 if the current limit is folded back to continuous at the end of the period
+M_FOLD2 = 13
+M_Q1 = 14  # true joint angles (rad): logging and metrics only, never feedback
+M_Q2 = 15
+M_DQ1 = 16  # true joint velocities (rad/s): logging and metrics only
+M_DQ2 = 17
+M_T = 18  # virtual time at the end of the period (s)
+M_SIZE = 19
+
+
+def _pi_gains(resistance: float, inductance: float, bandwidth: float, h: float) -> tuple[float, float]:
+    """(KP, KI) of the current PI: pole-zero cancellation, done exactly in discrete time.
+
+    The continuous design Kp = 2 pi f L, Ki = 2 pi f R cancels the R-L pole and leaves a first-order
+    loop of bandwidth f; run as-is at 20 kHz it comes out 8 % fast at 500 Hz. Here the PI zero sits
+    on the sampled plant pole exp(-R h / L) and the closed-loop pole on exp(-2 pi f h), so the step
+    response is 1 - exp(-2 pi f t) at every sample. Both gains tend to 2 pi f L and 2 pi f R as h -> 0.
+    """
+    one_minus_p = -math.expm1(-2.0 * math.pi * bandwidth * h)
+    one_minus_a = -math.expm1(-resistance * h / inductance)
+    return resistance * one_minus_p / one_minus_a, resistance * one_minus_p / h
+
+
+def pack_drive(params: ItbotParams | None = None) -> np.ndarray:
+    """The actuator chain of both joints as the flat vector D that `step_period` reads."""
+    p = params or DEFAULT_PARAMS
+    h = p.timing.fpga_dt
+    amp = p.amplifier
+    D = np.zeros(D_SIZE)
+    for k, j in enumerate(p.joints):
+        one_minus_a = -math.expm1(-j.resistance * h / j.inductance)
+        D[D_KP1 + k], D[D_KI1 + k] = _pi_gains(j.resistance, j.inductance, amp.current_loop_bandwidth, h)
+        D[D_AD1 + k] = 1.0 - one_minus_a
+        D[D_AVG1 + k] = one_minus_a * j.inductance / (j.resistance * h)
+        D[D_INVR1 + k] = 1.0 / j.resistance
+        D[D_KE1 + k] = j.kt
+        D[D_KT1 + k] = j.kt
+        D[D_N1 + k] = j.gear_ratio
+        D[D_ETA1 + k] = j.gear_efficiency
+        D[D_ICONT1 + k] = j.current_limit_cont
+        D[D_IPEAK1 + k] = j.current_limit_peak
+        D[D_BV1 + k] = j.viscous_friction
+        D[D_FC1 + k] = j.coulomb_friction
+        D[D_DIR1 + k] = j.direction
+        D[D_RES1 + k] = j.rad_per_count
+    D[D_VBUS] = amp.bus_voltage
+    D[D_TPEAK] = round(amp.peak_time / h)
+    D[D_VEPS] = FRICTION_V_EPS
+    D[D_NOISE] = amp.current_noise
+    D[D_DT] = h
+    D[D_NSUB] = p.timing.substeps
+    return D
+
+
+def new_state(params: ItbotParams | None = None, q0: Sequence[float] = (0.0, 0.0),
+              dq0: Sequence[float] = (0.0, 0.0)) -> np.ndarray:
+    """A fresh state X: at (q0, dq0), currents and integrators zero, full peak-current budget."""
+    p = params or DEFAULT_PARAMS
+    q = np.asarray(q0, dtype=float)
+    dq = np.asarray(dq0, dtype=float)
+    if q.shape != (2,) or dq.shape != (2,):
+        raise ValueError(f"q0 and dq0 must have shape (2,), got {q.shape} and {dq.shape}")
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(dq))):
+        raise ValueError("q0 and dq0 must be finite")
+    X = np.zeros(X_SIZE)
+    X[X_Q1:X_Q2 + 1] = q
+    X[X_DQ1:X_DQ2 + 1] = dq
+    X[X_DT] = p.timing.fpga_dt
+    return X
+
+
+def new_measurement() -> np.ndarray:
+    """A zeroed measurement vector `meas` of length M_SIZE."""
+    return np.zeros(M_SIZE)

@@ -1,0 +1,279 @@
+"""The FPGA emulation as its own process, beside the RT process like the FPGA beside the RT processor.
+
+`Emulation` wraps the compiled period kernel with its preallocated state; the in-process `virtual`
+plant uses it directly, `serve()` puts it behind a ZeroMQ ROUTER socket. Virtual time: every step
+request advances the plant one RT period (substeps x fpga_dt), nothing happens between requests.
+
+Wire format (msgpack maps with string keys, one frame; details in docs/PLANTS.md):
+
+    step    {"seq": u64, "i_ref": [a1, a2]}  (+ optional "tau_dist": [n_m1, n_m2], held over the period)
+    reset   {"seq": u64, "cmd": "reset", "q0": [q1, q2]}  (+ optional "dq0")
+    status  {"seq": u64, "cmd": "status"}
+    reply   {"seq", "ok": true, "t", "counts", "i", "f", "q", "dq"}  (+ status/reset: "info")
+    error   {"seq": u64 | None, "ok": false, "error": "..."}  -- state unchanged
+
+The state belongs to the process, not to a client: an RT process that restarts simply reconnects and
+continues. When several step requests of one client are queued (the server was stopped or slow),
+only the newest is executed, like a setpoint register that the FPGA latches once per period; the
+superseded ones are dropped unanswered (the client has already given up on them).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from fpga_sim.drive import (
+    D_DIR1,
+    D_RES1,
+    M_COUNT1,
+    M_DQ1,
+    M_FX,
+    M_I1,
+    M_Q1,
+    M_T,
+    X_Q1,
+    new_measurement,
+    new_state,
+    pack_drive,
+)
+from fpga_sim.kernel import seed_noise, step_period
+from rt_core.model import fk_k, jacobian_k, pack_model
+from rt_core.params import DEFAULT_PARAMS, ItbotParams
+
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:5557"
+MAX_MESSAGE_BYTES = 1024  # a valid request is under 100 bytes
+MAX_CURRENT_REQUEST = 1000.0  # A; anything larger is garbage, not a setpoint (the loop clamps far lower)
+INTERACTIONS = ("none",)
+
+
+class Emulation:
+    """Drive constants, plant state and measurement of one iTbot, all allocated here; `step()` only
+    writes into them. `i_ref` and `tau_dist` are the inputs of the next period."""
+
+    def __init__(self, params: ItbotParams | None = None, q0: Sequence[float] = (0.0, 0.0),
+                 dq0: Sequence[float] = (0.0, 0.0), interaction: str = "none", seed: int = 0) -> None:
+        self.params = params or DEFAULT_PARAMS
+        if interaction not in INTERACTIONS:
+            raise ValueError(f"unknown interaction {interaction!r}; valid: {', '.join(INTERACTIONS)}")
+        self.interaction = interaction
+        self.D = pack_drive(self.params)
+        self.P = pack_model(self.params, include_rotor=True)
+        self.X = new_state(self.params, q0, dq0)
+        self.meas = new_measurement()
+        self.i_ref = np.zeros(2)
+        self.tau_dist = np.zeros((self.params.timing.substeps, 2))
+        self.f_ext = np.zeros(2)
+        # q = DIR * (count + 1/2) * RES: the middle of the count's interval (the kernel floors).
+        self.rad_per_count = np.array([self.D[D_DIR1] * self.D[D_RES1],
+                                       self.D[D_DIR1 + 1] * self.D[D_RES1 + 1]])
+        self.step()  # load or compile the kernel now, not in the first RT cycle
+        seed_noise(seed)
+        self.reset(q0, dq0)
+
+    def reset(self, q0: Sequence[float], dq0: Sequence[float] = (0.0, 0.0)) -> None:
+        """Restart at (q0, dq0) at virtual time 0, currents zero; fills meas without advancing."""
+        self.X[:] = new_state(self.params, q0, dq0)
+        self.i_ref[:] = 0.0
+        m = self.meas
+        m[:] = 0.0
+        m[M_Q1:M_Q1 + 2] = self.X[X_Q1:X_Q1 + 2]
+        m[M_DQ1:M_DQ1 + 2] = dq0
+        for k in range(2):
+            m[M_COUNT1 + k] = math.floor(m[M_Q1 + k] / self.rad_per_count[k])
+
+    def step(self) -> None:
+        """Advance one RT period with the current inputs; the sample is in `meas`."""
+        step_period(self.D, self.P, self.X, self.i_ref, self.tau_dist, self.f_ext, self.meas)
+
+    def handle_xy(self) -> tuple[float, float, float, float]:
+        """True handle position and velocity (x, y, vx, vy), for the interaction model."""
+        q1, q2, dq1, dq2 = self.X[0], self.X[1], self.X[2], self.X[3]
+        x, y = fk_k(self.P, q1, q2)
+        j11, j12, j21, j22 = jacobian_k(self.P, q1, q2)
+        return x, y, j11 * dq1 + j12 * dq2, j21 * dq1 + j22 * dq2
+
+    def sample(self) -> dict[str, Any]:
+        """The current measurement as the wire reply's fields (plain Python numbers)."""
+        m = self.meas
+        return {"t": float(m[M_T]), "counts": [int(m[M_COUNT1]), int(m[M_COUNT1 + 1])],
+                "i": [float(m[M_I1]), float(m[M_I1 + 1])], "f": [float(m[M_FX]), float(m[M_FX + 1])],
+                "q": [float(m[M_Q1]), float(m[M_Q1 + 1])], "dq": [float(m[M_DQ1]), float(m[M_DQ1 + 1])]}
+
+    def info(self) -> dict[str, Any]:
+        """What a client needs to interpret samples: count scale, period, interaction."""
+        return {"rad_per_count": [float(v) for v in self.rad_per_count], "rt_dt": self.params.timing.rt_dt,
+                "substeps": self.params.timing.substeps, "interaction": self.interaction}
+
+
+# ------------------------------------------------------------------ request validation
+
+
+class RequestError(ValueError):
+    """A request that is not one of the documented messages; answered with an error reply."""
+
+
+def _seq(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2**64:
+        raise RequestError("'seq' must be an integer in [0, 2**64)")
+    return value
+
+
+def _pair(msg: dict[str, Any], key: str, limit: float) -> tuple[float, float]:
+    value = msg[key]
+    if not isinstance(value, list) or len(value) != 2:
+        raise RequestError(f"{key!r} must be a list of two numbers")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > limit:
+            raise RequestError(f"{key!r} entries must be finite numbers with magnitude <= {limit:g}")
+        out.append(float(v))
+    return out[0], out[1]
+
+
+_KEYS = {"step": {"seq", "i_ref", "tau_dist"}, "reset": {"seq", "cmd", "q0", "dq0"}, "status": {"seq", "cmd"}}
+_REQUIRED = {"step": {"seq", "i_ref"}, "reset": {"seq", "cmd", "q0"}, "status": {"seq", "cmd"}}
+
+
+def parse_request(payload: bytes) -> dict[str, Any]:
+    """Decode and validate one request; returns it with "cmd" filled in, or raises RequestError."""
+    import msgpack
+
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise RequestError(f"message of {len(payload)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        msg = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=0, max_ext_len=0,
+                              max_str_len=64, max_array_len=8, max_map_len=8)
+    except Exception as exc:  # msgpack raises several unrelated types for bad input
+        raise RequestError(f"not a msgpack message: {exc.__class__.__name__}") from None
+    if not isinstance(msg, dict):
+        raise RequestError("request must be a msgpack map")
+    if "seq" not in msg:
+        raise RequestError("missing 'seq'")
+    msg["seq"] = _seq(msg["seq"])
+    cmd = msg.get("cmd", "step")
+    if cmd not in _KEYS or (cmd == "step" and "cmd" in msg):
+        raise RequestError(f"unknown cmd {cmd!r}; valid: 'reset', 'status' (a step has no cmd)")
+    keys = set(msg)
+    if keys - _KEYS[cmd]:
+        raise RequestError(f"unknown field(s) {sorted(keys - _KEYS[cmd])} in {cmd} request")
+    if _REQUIRED[cmd] - keys:
+        raise RequestError(f"missing field(s) {sorted(_REQUIRED[cmd] - keys)} in {cmd} request")
+    msg["cmd"] = cmd
+    if cmd == "step":
+        msg["i_ref"] = _pair(msg, "i_ref", MAX_CURRENT_REQUEST)
+        msg["tau_dist"] = _pair(msg, "tau_dist", 1e4) if "tau_dist" in msg else (0.0, 0.0)
+    elif cmd == "reset":
+        msg["q0"] = _pair(msg, "q0", 100.0)
+        msg["dq0"] = _pair(msg, "dq0", 100.0) if "dq0" in msg else (0.0, 0.0)
+    return msg
+
+
+def handle_request(em: Emulation, req: dict[str, Any]) -> dict[str, Any]:
+    """Apply one validated request to the emulation and build its reply."""
+    cmd = req["cmd"]
+    if cmd == "step":
+        em.i_ref[0], em.i_ref[1] = req["i_ref"]
+        em.tau_dist[:, 0], em.tau_dist[:, 1] = req["tau_dist"]
+        em.step()
+    elif cmd == "reset":
+        em.reset(req["q0"], req["dq0"])
+    reply = {"seq": req["seq"], "ok": True, **em.sample()}
+    if cmd != "step":
+        reply["info"] = em.info()
+    return reply
+
+
+# ------------------------------------------------------------------ the server
+
+
+def serve(endpoint: str = DEFAULT_ENDPOINT, params: ItbotParams | None = None,
+          q0: Sequence[float] = (0.0, 0.0), interaction: str = "none", quiet: bool = False) -> int:
+    """Run the FPGA-sim process until SIGINT/SIGTERM; returns 0. Raises ValueError (bad
+    configuration) or OSError (endpoint cannot be bound) before serving."""
+    import msgpack
+    import zmq
+
+    stop = []
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.append(signum)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    em = Emulation(params, q0, interaction=interaction)
+    ctx = zmq.Context()
+    sock = ctx.socket(zmq.ROUTER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)  # oversize senders are disconnected by libzmq
+    sock.setsockopt(zmq.RCVHWM, 1000)
+    sock.setsockopt(zmq.SNDHWM, 1000)
+    try:
+        sock.bind(endpoint)
+    except zmq.ZMQError as exc:
+        sock.close()
+        ctx.term()
+        raise OSError(f"cannot bind {endpoint}: {exc}") from None
+    if not quiet:
+        print(f"[fpga-sim] serving {endpoint} (period {em.params.timing.rt_dt * 1e3:g} ms = "
+              f"{em.params.timing.substeps} x {em.params.timing.fpga_dt * 1e6:g} us)", file=sys.stderr,
+              flush=True)
+    pack = msgpack.Packer().pack
+    try:
+        while not stop:
+            if not sock.poll(100):
+                continue
+            batch = []
+            while len(batch) < 256:
+                try:
+                    batch.append(sock.recv_multipart(zmq.NOBLOCK))
+                except zmq.Again:
+                    break
+            for frames, reply in _run_batch(em, batch):
+                sock.send_multipart([*frames[:-1], pack(reply)])
+    finally:
+        sock.close(linger=0)
+        ctx.term()
+        for s, handler in old.items():
+            signal.signal(s, handler)
+    return 0
+
+
+def _run_batch(em: Emulation, batch: list[list[bytes]]) -> list[tuple[list[bytes], dict[str, Any]]]:
+    """Parse a batch of queued requests, execute them in order except superseded steps, and pair
+    each answered request's envelope with its reply."""
+    parsed: list[tuple[list[bytes], dict[str, Any] | RequestError]] = []
+    newest_step: dict[bytes, int] = {}
+    for frames in batch:
+        try:
+            if len(frames) < 2 or len(frames) > 4:
+                raise RequestError("expected one message frame")
+            req: dict[str, Any] | RequestError = parse_request(frames[-1])
+            if req["cmd"] == "step":
+                newest_step[frames[0]] = len(parsed)
+        except RequestError as exc:
+            req = exc
+        parsed.append((frames, req))
+    out = []
+    for idx, (frames, req) in enumerate(parsed):
+        if isinstance(req, RequestError):
+            out.append((frames, {"seq": _seq_or_none(frames[-1]), "ok": False, "error": str(req)}))
+        elif req["cmd"] != "step" or newest_step[frames[0]] == idx:
+            out.append((frames, handle_request(em, req)))
+    return out
+
+
+def _seq_or_none(payload: bytes) -> int | None:
+    """Best-effort seq of a rejected request, so the client can match the error to its request."""
+    import msgpack
+
+    try:
+        msg = msgpack.unpackb(payload, raw=False, max_bin_len=0, max_ext_len=0, max_str_len=64,
+                              max_array_len=8, max_map_len=8)
+        return _seq(msg["seq"])
+    except Exception:
+        return None

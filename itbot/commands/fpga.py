@@ -1,0 +1,37 @@
+"""`itbot fpga [--endpoint ENDPOINT] [--config FILE] [--q0 Q1 Q2]`: run the FPGA emulation as its
+own process (ZeroMQ ROUTER, one msgpack request per RT cycle; see docs/PLANTS.md)."""
+
+from __future__ import annotations
+
+import argparse
+
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:5557"  # fpga_sim.process.DEFAULT_ENDPOINT, without importing numba
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fpga", help="run the FPGA-sim process the `fpga` plant talks to")
+    p.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
+                   help=f"ZeroMQ endpoint to bind (default {DEFAULT_ENDPOINT}; ipc://PATH also works)")
+    p.add_argument("--config", metavar="FILE", help="TOML file of parameter overrides")
+    p.add_argument("--q0", nargs=2, type=float, metavar=("Q1", "Q2"), default=(0.0, 0.0),
+                   help="initial joint angles in rad (default 0 0)")
+    p.add_argument("--quiet", action="store_true", help="do not print the serving line")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from itbot.cli import CliError
+    from rt_core.params import ParamError, load_params
+
+    if not args.endpoint.startswith(("tcp://", "ipc://")):
+        raise CliError(f"--endpoint {args.endpoint!r}: expected tcp://HOST:PORT or ipc://PATH")
+    try:
+        params = load_params(args.config)
+    except ParamError as exc:
+        raise CliError(str(exc)) from None
+    from fpga_sim.process import serve
+
+    try:
+        return serve(args.endpoint, params, tuple(args.q0), quiet=args.quiet)
+    except (ValueError, OSError) as exc:
+        raise CliError(str(exc)) from None

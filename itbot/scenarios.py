@@ -1,0 +1,93 @@
+"""Named simulation scenarios: the paper's S1-S3 and the two physiotherapy experiments.
+
+A scenario fixes the controller (preset, kind), the reference, the disturbance and the patient's
+interaction force; `run_scenario` builds the arrays and hands them to `itbot.sim.simulate`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from itbot.sim import SimResult, simulate
+from rt_core import control, tasks
+from rt_core import trajectory as tr
+from rt_core.interaction import interaction_preset, pack_interaction
+from rt_core.params import DEFAULT_PARAMS, ItbotParams
+
+# Rest posture the physiotherapy scenarios start from (rad): forearm in front of the patient.
+TASK_START = (math.radians(-20.0), math.radians(110.0))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    controller: Callable[[], control.ControllerConfig]
+    disturbance: str  # "paper" (section 5, scenario 2) or "none"
+    interaction: str  # rt_core.interaction preset
+    task: str | None  # rt_core.tasks name, or None for the paper's sinusoid
+    duration: float  # default horizon (s); tasks default to their own length
+
+    @property
+    def paper(self) -> bool:
+        return self.task is None
+
+
+SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
+    Scenario("paper-s1", "paper S1: FBC, no disturbance (joint limits lifted)",
+             lambda: control.preset("paper", covariances="tuned", kind="fbc"), "none", "none", None, 20.0),
+    Scenario("paper-s2", "paper S2: FBC with the paper's disturbance torque (joint limits lifted)",
+             lambda: control.preset("paper", covariances="tuned", kind="fbc"), "paper", "none", None, 20.0),
+    Scenario("paper-s3", "paper S3: FBC + DFK, tuned covariances, disturbance (joint limits lifted)",
+             lambda: control.preset("paper-s3", kind="fbc_dfk"), "paper", "none", None, 20.0),
+    Scenario("paper-s3-literal", "paper S3 with the paper's literal covariances P0 = Q = R = 10 I",
+             lambda: control.preset("paper", kind="fbc_dfk"), "paper", "none", None, 20.0),
+    Scenario("simple-task", "guided flexion/extension with the patient's interaction force",
+             lambda: control.preset("tuned", kind="fbc_dfk"), "none", "simple-task", "simple", math.nan),
+    Scenario("repetitive-task", "repetitive task, continuous contact, time-varying interaction force",
+             lambda: control.preset("tuned", kind="fbc_dfk"), "none", "repetitive-task", "repetitive",
+             math.nan),
+)}
+
+
+def paper_disturbance(t: np.ndarray) -> np.ndarray:
+    """The paper's xi (section 5, scenario 2) as a driving joint torque, tau_dist = -xi (N m)."""
+    fast = 0.5 * np.sin(200.0 * np.pi * t)
+    return -np.stack([4.0 * np.sin(t) + fast, np.cos(3.0 * t) + fast], axis=-1)
+
+
+def reference(scenario: Scenario, duration: float | None, params: ItbotParams) -> tr.Trajectory:
+    """The scenario's trajectory; the paper's sinusoid deliberately leaves joint 1's range."""
+    if scenario.paper:
+        return tr.paper_sinusoid(duration or scenario.duration, params)
+    traj = tasks.build_task(scenario.task, {}, params, TASK_START)
+    if duration is not None and duration < traj.t[-1]:
+        traj = traj.truncated(duration)
+    return traj
+
+
+def run_scenario(name: str, fidelity: str, duration: float | None = None,
+                 params: ItbotParams | None = None, quiet: bool = True) -> tuple[SimResult, tr.Trajectory]:
+    """Run one scenario; KeyError-free: unknown names raise ValueError listing the valid ones."""
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(SCENARIOS)}")
+    p = params or DEFAULT_PARAMS
+    sc = SCENARIOS[name]
+    traj = reference(sc, duration, p)
+    ref = traj.ref_array()
+    n, sub = ref.shape[0], p.timing.substeps
+    if sc.disturbance == "paper":
+        t_sub = (np.arange(n * sub) * p.timing.fpga_dt).reshape(n, sub)
+        dist = np.ascontiguousarray(paper_disturbance(t_sub))
+    else:
+        dist = np.zeros((n, sub, 2))
+    inter = None if sc.interaction == "none" else pack_interaction(interaction_preset(sc.interaction))
+    result = simulate(ref, dist, sc.controller(), fidelity, p, inter, scenario=name, quiet=quiet)
+    if traj.limits_lifted:
+        result.notes.append("joint limits lifted for this scenario (the paper's sinusoid leaves "
+                            "joint 1's +-85 deg range)")
+    return result, traj

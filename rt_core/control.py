@@ -1,0 +1,290 @@
+"""The RT control step: derivative-free Kalman filter (DFK) + flatness-based control (FBC).
+
+One compiled call per 1 kHz tick (`control_step`), in place and allocation-free:
+
+1. DFK measurement update with the measured joint angles z = [th1, th2];
+2. FBC law in flat coordinates (DESIGN.md section 4, paper eq. 45)
+   vartheta_i = ddq_ref_i + kd_i (dq_ref_i - dq_i) + kp_i (q_ref_i - q_i) - d_hat_i  (d_hat: fbc_dfk only);
+3. joint torque tau = M(q) vartheta + C(q, dq) dq + G(q) from `rt_core.model` (the inverse of the
+   0-flat normal form), saturated at the torque of the peak current limit, and motor currents;
+4. the flat input actually applied, vartheta_applied = M^-1 (tau_sat - C dq - G), drives the DFK time
+   update, so saturation never corrupts the disturbance estimate.
+
+Configuration (`ControllerConfig`, presets in `PRESETS`) is immutable and validated; it is packed
+once with the robot parameters into the constant vector K (`pack_controller`), and the mutable filter
+state lives in S (`new_controller_state`). Equations, presets and the tuning are in docs/CONTROL.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from rt_core import dfk
+from rt_core.actuation import A_SIZE, A_TAUMAX1, pack_actuation, torque_to_current_k
+from rt_core.dfk import K_DFK_SIZE, S_DFK_SIZE, S_X, measurement_update_k, time_update_k
+from rt_core.jit import njit
+from rt_core.model import P_SIZE, bias_k, mass_k, pack_model
+from rt_core.params import DEFAULT_PARAMS, ItbotParams
+
+KINDS = ("fbc", "fbc_dfk")
+
+KP_MAX = 1.0e4  # 1/s^2: a 100 rad/s natural frequency, far above any therapy motion
+KD_MAX = 1.0e3  # 1/s: kd * rt_dt = 1 at 1 kHz, beyond which the sampled derivative loop misbehaves
+COV_MAX = 1.0e12  # covariance entries above this are a typo, not a tuning
+
+STATE_NAMES = ("th1", "dth1", "th2", "dth2", "d1", "dd1", "d2", "dd2")
+
+# K: constants. The filter's part (Ad, Bd, Q, R) comes first, laid out by rt_core.dfk.
+K_AD = dfk.K_AD
+K_BD = dfk.K_BD
+K_Q = dfk.K_Q
+K_R = dfk.K_R
+K_KIND = K_DFK_SIZE  # 0.0 = fbc, 1.0 = fbc_dfk
+K_KP = K_KIND + 1  # 2 entries (1/s^2)
+K_KD = K_KP + 2  # 2 entries (1/s)
+K_TAUMAX = K_KD + 2  # 2 entries: joint torque at the peak current limit (N m)
+K_DT = K_TAUMAX + 2  # RT period (s) the filter was discretised for
+K_MODEL = K_DT + 1  # P_SIZE entries: the controller's model, rt_core.model.pack_model
+K_ACT = K_MODEL + P_SIZE  # A_SIZE entries: rt_core.actuation.pack_actuation
+K_SIZE = K_ACT + A_SIZE
+
+# S: mutable state. The filter's prior estimate and covariance come first (rt_core.dfk).
+S_P = dfk.S_P
+S_VT = S_DFK_SIZE  # 2 entries: flat input applied in the last cycle (rad/s^2)
+S_TAU = S_VT + 2  # 2 entries: joint torque applied in the last cycle (N m)
+S_STEPS = S_TAU + 2  # cycles run since the state was created
+S_SIZE = S_STEPS + 1
+
+# out: one record per cycle, two entries (joint 1, joint 2) each.
+O_TAU = 0  # saturated joint torque (N m)
+O_IREF = 2  # motor current setpoints (A, motor sign)
+O_QHAT = 4  # filter's posterior joint angles (rad)
+O_DQHAT = 6  # filter's posterior joint velocities (rad/s)
+O_DHAT = 8  # filter's posterior disturbance accelerations (rad/s^2); compensated only by fbc_dfk
+O_VT = 10  # flat input actually applied (rad/s^2)
+O_INNOV = 12  # innovation z - C x_hat- (rad)
+O_SAT = 14  # 1.0 when the joint's torque was limited (or was not finite and was zeroed), else 0.0
+O_TAU_RAW = 16  # torque the law asked for, before saturation (N m)
+O_SIZE = 18
+
+
+class ControllerConfigError(ValueError):
+    """A controller configuration that is not a usable tuning; the message names field and value."""
+
+
+def _real(value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError
+    return float(value)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Controller kind, per-joint gains and the DFK's diagonal covariances (immutable, validated).
+
+    kp, kd: per joint, units 1/s^2 and 1/s (flat coordinates). p0, q: 8 diagonal entries in state
+    order [th1, dth1, th2, dth2, d1, dd1, d2, dd2], q discrete per period (P- = Ad P Ad^T + Q).
+    r: 2 diagonal entries (rad^2). The defaults are the shipped "tuned" preset.
+    """
+
+    kind: str = "fbc_dfk"
+    kp: tuple[float, float] = (100.0, 100.0)
+    kd: tuple[float, float] = (20.0, 20.0)
+    p0: tuple[float, ...] = (1.43e-7, 1.0, 1.43e-7, 1.0, 400.0, 1.0e4, 400.0, 1.0e4)
+    q: tuple[float, ...] = (1.0e-14, 1.0e-10, 1.0e-14, 1.0e-10, 1.0e-6, 10.0, 1.0e-6, 10.0)
+    r: tuple[float, float] = (1.43e-7, 1.43e-7)
+    include_rotor: bool = True
+
+    def __post_init__(self) -> None:
+        for name, n in _VECTORS.items():
+            value = getattr(self, name)
+            try:
+                seq = tuple(_real(v) for v in value)
+            except TypeError:
+                raise ControllerConfigError(
+                    f"ControllerConfig.{name} = {value!r}: must be {n} real numbers") from None
+            if len(seq) != n:
+                raise ControllerConfigError(
+                    f"ControllerConfig.{name} = {value!r}: must have {n} entries, got {len(seq)}")
+            object.__setattr__(self, name, seq)
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ControllerConfigError naming the first bad field, its joint or state, and value."""
+        if self.kind not in KINDS:
+            raise ControllerConfigError(f"ControllerConfig.kind = {self.kind!r}: must be one of {KINDS}")
+        if not isinstance(self.include_rotor, bool):
+            raise ControllerConfigError(
+                f"ControllerConfig.include_rotor = {self.include_rotor!r}: must be True or False")
+        for name, (upper, unit) in _LIMITS.items():
+            for i, v in enumerate(getattr(self, name)):
+                label = f"joint {i + 1}" if len(getattr(self, name)) == 2 else STATE_NAMES[i]
+                where = f"ControllerConfig.{name}[{label}] = {v!r}"
+                if not math.isfinite(v):
+                    raise ControllerConfigError(f"{where}: must be finite")
+                if v <= 0.0:
+                    raise ControllerConfigError(f"{where}: must be > 0 {unit}")
+                if v > upper:
+                    raise ControllerConfigError(f"{where}: must be <= {upper:g} {unit}")
+
+    def with_changes(self, **changes: Any) -> ControllerConfig:
+        """A validated copy with `changes` applied; on any error raises and `self` stays in use."""
+        valid = {f.name for f in fields(self)}
+        for key in changes:
+            if key not in valid:
+                raise ControllerConfigError(
+                    f"ControllerConfig has no field {key!r}; valid: {', '.join(sorted(valid))}")
+        return replace(self, **changes)
+
+    def with_covariances_of(self, other: ControllerConfig) -> ControllerConfig:
+        """These gains and kind with the DFK covariances (p0, q, r) of `other`."""
+        return self.with_changes(p0=other.p0, q=other.q, r=other.r)
+
+
+_VECTORS = {"kp": 2, "kd": 2, "p0": 8, "q": 8, "r": 2}
+_LIMITS = {"kp": (KP_MAX, "1/s^2"), "kd": (KD_MAX, "1/s"), "p0": (COV_MAX, "(state units)^2"),
+           "q": (COV_MAX, "(state units)^2"), "r": (COV_MAX, "rad^2")}
+
+_PAPER_COV = dict(p0=(10.0,) * 8, q=(10.0,) * 8, r=(10.0, 10.0))
+TUNED = ControllerConfig()
+
+PRESETS: dict[str, ControllerConfig] = {
+    # the paper's simulation (section 5.1): kp = 10, kd = 50, P0 = Q = 10 I8, R = 10 I2
+    "paper": ControllerConfig(kp=(10.0, 10.0), kd=(50.0, 50.0), **_PAPER_COV),
+    # the paper's experiments (section 6): kp = 18, kd = 75, same covariances
+    "paper-experiment": ControllerConfig(kp=(18.0, 18.0), kd=(75.0, 75.0), **_PAPER_COV),
+    # the shipped default (docs/CONTROL.md): critically damped at 10 rad/s, tuned covariances
+    "tuned": TUNED,
+    # scenario S3 as we run it: the paper's simulation gains with the tuned covariances
+    "paper-s3": ControllerConfig(kp=(10.0, 10.0), kd=(50.0, 50.0)).with_covariances_of(TUNED),
+}
+
+
+def preset(name: str, covariances: str | None = None, kind: str | None = None) -> ControllerConfig:
+    """The named preset, optionally with the covariances of another preset and another kind.
+
+    `preset("paper", covariances="tuned", kind="fbc_dfk")` is scenario paper-s3.
+    """
+    for n in (name, covariances):
+        if n is not None and n not in PRESETS:
+            raise ControllerConfigError(f"unknown controller preset {n!r}; valid: {', '.join(PRESETS)}")
+    config = PRESETS[name]
+    if covariances is not None:
+        config = config.with_covariances_of(PRESETS[covariances])
+    if kind is not None:
+        config = config.with_changes(kind=kind)
+    return config
+
+
+def pack_controller(config: ControllerConfig, params: ItbotParams | None = None) -> np.ndarray:
+    """The constant vector K the compiled step reads (layout K_*)."""
+    p = params or DEFAULT_PARAMS
+    config.validate()
+    K = np.zeros(K_SIZE)
+    dfk.pack_filter(K, p.timing.rt_dt, config.q, config.r)
+    K[K_KIND] = float(KINDS.index(config.kind))
+    K[K_KP:K_KP + 2] = config.kp
+    K[K_KD:K_KD + 2] = config.kd
+    A = pack_actuation(p)
+    K[K_TAUMAX:K_TAUMAX + 2] = A[A_TAUMAX1:A_TAUMAX1 + 2]
+    K[K_DT] = p.timing.rt_dt
+    K[K_MODEL:K_MODEL + P_SIZE] = pack_model(p, config.include_rotor)
+    K[K_ACT:K_ACT + A_SIZE] = A
+    return K
+
+
+def new_controller_state(config: ControllerConfig, q0: ArrayLike, dq0: ArrayLike | None = None) -> np.ndarray:
+    """Fresh state S (layout S_*): estimate [q0, dq0 (default 0), d = 0], covariance diag(p0)."""
+    q0 = np.asarray(q0, dtype=float)
+    dq0 = np.zeros(2) if dq0 is None else np.asarray(dq0, dtype=float)
+    if q0.shape != (2,) or dq0.shape != (2,) or not (np.all(np.isfinite(q0)) and np.all(np.isfinite(dq0))):
+        raise ValueError(f"q0 and dq0 must be 2 finite numbers each, got {q0!r}, {dq0!r}")
+    S = np.zeros(S_SIZE)
+    x0 = np.array([q0[0], dq0[0], q0[1], dq0[1], 0.0, 0.0, 0.0, 0.0])
+    dfk.init_filter(S, x0, config.p0)
+    return S
+
+
+@njit
+def _limit(tau: float, lim: float) -> tuple[float, float]:
+    """Saturate at +-lim; a non-finite request becomes zero torque. Returns (tau, flag)."""
+    if abs(tau) <= lim:
+        return tau, 0.0
+    if not math.isfinite(tau):
+        return 0.0, 1.0
+    return math.copysign(lim, tau), 1.0
+
+
+@njit
+def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.ndarray, ref: np.ndarray,
+                 out: np.ndarray) -> None:
+    """One RT cycle: DFK correction with q_meas, FBC law, saturated torque, DFK prediction.
+
+    q_meas: measured joint angles (rad). dq_meas: exact joint velocities, or NaN when only halls are
+    read. ref: [q1, dq1, ddq1, q2, dq2, ddq2]. Writes out (layout O_*); updates S in place.
+    """
+    out[O_INNOV] = measurement_update_k(K, S, 0, q_meas[0])
+    out[O_INNOV + 1] = measurement_update_k(K, S, 1, q_meas[1])
+    qh1 = S[S_X]
+    dqh1 = S[S_X + 1]
+    qh2 = S[S_X + 2]
+    dqh2 = S[S_X + 3]
+    dh1 = S[S_X + 4]
+    dh2 = S[S_X + 6]
+    if K[K_KIND] > 0.5:
+        q1, dq1, q2, dq2, c1, c2 = qh1, dqh1, qh2, dqh2, dh1, dh2
+    else:
+        # conventional FBC: no compensation; exact measurements when the plant provides them
+        c1 = c2 = 0.0
+        q1, dq1, q2, dq2 = qh1, dqh1, qh2, dqh2
+        if math.isfinite(dq_meas[0]):
+            q1, dq1 = q_meas[0], dq_meas[0]
+        if math.isfinite(dq_meas[1]):
+            q2, dq2 = q_meas[1], dq_meas[1]
+    vt1 = ref[2] + K[K_KD] * (ref[1] - dq1) + K[K_KP] * (ref[0] - q1) - c1
+    vt2 = ref[5] + K[K_KD + 1] * (ref[4] - dq2) + K[K_KP + 1] * (ref[3] - q2) - c2
+
+    P = K[K_MODEL:K_MODEL + P_SIZE]
+    m11, m12, m22 = mass_k(P, q2)
+    b1, b2 = bias_k(P, q1, q2, dq1, dq2)
+    raw1 = m11 * vt1 + m12 * vt2 + b1
+    raw2 = m12 * vt1 + m22 * vt2 + b2
+    tau1, sat1 = _limit(raw1, K[K_TAUMAX])
+    tau2, sat2 = _limit(raw2, K[K_TAUMAX + 1])
+    # the flat input the plant really receives (equals vt when nothing saturated)
+    r1 = tau1 - b1
+    r2 = tau2 - b2
+    inv_det = 1.0 / (m11 * m22 - m12 * m12)
+    va1 = (m22 * r1 - m12 * r2) * inv_det
+    va2 = (m11 * r2 - m12 * r1) * inv_det
+
+    out[O_TAU] = tau1
+    out[O_TAU + 1] = tau2
+    i1, i2 = torque_to_current_k(K[K_ACT:K_ACT + A_SIZE], tau1, tau2)
+    out[O_IREF] = i1
+    out[O_IREF + 1] = i2
+    out[O_QHAT] = qh1
+    out[O_QHAT + 1] = qh2
+    out[O_DQHAT] = dqh1
+    out[O_DQHAT + 1] = dqh2
+    out[O_DHAT] = dh1
+    out[O_DHAT + 1] = dh2
+    out[O_VT] = va1
+    out[O_VT + 1] = va2
+    out[O_SAT] = sat1
+    out[O_SAT + 1] = sat2
+    out[O_TAU_RAW] = raw1
+    out[O_TAU_RAW + 1] = raw2
+
+    time_update_k(K, S, 0, va1)
+    time_update_k(K, S, 1, va2)
+    S[S_VT] = va1
+    S[S_VT + 1] = va2
+    S[S_TAU] = tau1
+    S[S_TAU + 1] = tau2
+    S[S_STEPS] += 1.0

@@ -1,0 +1,211 @@
+"""A model of the patient's hand on the handle, to disturb therapy tasks as the paper's subjects did.
+
+The paper's experiments (section 6) attached a subject's hand to the end-effector: "natural
+interaction" in the simple task, "continuous human-robot contact" with time-varying disturbances in
+the repetitive one. No force data are published, so this model and its numbers are assumptions of
+plausible size, stated per field. The force the hand exerts on the handle (N, base frame; it drives
+the robot through + J^T f, docs/ARCHITECTURE.md) is
+
+    f = -k(t) (p - p_rest) - b(t) v                    passive arm: spring to the rest posture, damper
+      + a(t) v / sqrt(|v|^2 + v_eps^2)                 voluntary bursts along (+ push) or against (-) motion
+      + A_tr sin(2 pi f_tr t + phase) u_tr             optional tremor along a fixed direction u_tr
+    k(t), b(t) = (k, b) * (1 + depth sin(2 pi t / period))   muscle tone varying over repetitions
+    |f| clipped to force_limit
+
+a(t) is a sequence of raised-cosine bursts (signed amplitude, duration, gap) drawn once from `seed`
+over `horizon` seconds and repeated with that period, so a run is reproducible. The rest posture is
+where the relaxed arm's passive forces balance its weight, hence there is no separate weight term.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+from rt_core.jit import njit
+from rt_core.params import _p
+
+# Layout of the packed interaction vector I.
+I_K = 0  # stiffness (N/m)
+I_B = 1  # damping (N s/m)
+I_REST_X = 2  # rest posture (m)
+I_REST_Y = 3
+I_TONE_DEPTH = 4  # relative stiffness/damping modulation (-)
+I_TONE_OMEGA = 5  # 2 pi / tone period (rad/s)
+I_V_EPS = 6  # speed below which the voluntary force fades (m/s)
+I_TREMOR_AMP = 7  # (N)
+I_TREMOR_OMEGA = 8  # (rad/s)
+I_TREMOR_PHASE = 9  # (rad)
+I_TREMOR_UX = 10  # tremor direction (unit vector)
+I_TREMOR_UY = 11
+I_F_MAX = 12  # force limit (N)
+I_HORIZON = 13  # burst schedule period (s)
+I_N_BURSTS = 14
+I_BURSTS = 16  # then MAX_BURSTS rows of (start s, duration s, signed amplitude N)
+MAX_BURSTS = 256
+I_SIZE = I_BURSTS + 3 * MAX_BURSTS
+
+_A = "assumption"
+_ANY_SIGN = {"rest_x", "rest_y", "tremor_angle"}
+
+
+@dataclass(frozen=True)
+class InteractionConfig:
+    """Parameters of the hand model; the defaults exert no force at all (preset "none")."""
+
+    stiffness: float = _p(0.0, "N/m", f"{_A}; postural hand stiffness is 1e2-1e3 N/m for small "
+                          "perturbations (Mussa-Ivaldi, Hogan & Bizzi 1985); a relaxed, guided arm over "
+                          "10-20 cm pulls back far less: presets 20-40 N/m")
+    damping: float = _p(0.0, "N*s/m", f"{_A}; order of reported hand viscosity, a few to ~20 N s/m "
+                        "(Tsuji et al. 1995): presets 2-4 N s/m for a relaxed arm")
+    rest_x: float = _p(0.15, "m", f"{_A}: the tasks' default start point")
+    rest_y: float = _p(0.25, "m", f"{_A}: the tasks' default start point")
+    tone_depth: float = _p(0.0, "-", f"{_A}: relative change of stiffness and damping over repetitions "
+                           "(spasticity, fatigue); 0 <= depth < 1")
+    tone_period: float = _p(12.0, "s", f"{_A}: period of the tone modulation")
+    burst_force_min: float = _p(0.0, "N", f"{_A}: voluntary pushes of 'a few N'")
+    burst_force_max: float = _p(0.0, "N", _A)
+    burst_duration_min: float = _p(0.5, "s", _A)
+    burst_duration_max: float = _p(1.5, "s", _A)
+    burst_gap_min: float = _p(1.0, "s", _A)
+    burst_gap_max: float = _p(4.0, "s", _A)
+    resist_fraction: float = _p(0.5, "-", f"{_A}: share of bursts that resist the motion (the rest assist)")
+    motion_eps: float = _p(0.01, "m/s", f"{_A}: the voluntary force fades below this handle speed")
+    tremor_amplitude: float = _p(0.0, "N", f"{_A}: small tremor force")
+    tremor_frequency: float = _p(5.0, "Hz", "pathological tremor 4-12 Hz, Parkinsonian rest tremor 4-6 Hz")
+    tremor_angle: float = _p(math.pi / 4, "rad", f"{_A}: tremor direction from the base x axis")
+    force_limit: float = _p(20.0, "N", f"{_A}: largest force a patient applies in these tasks")
+    horizon: float = _p(120.0, "s", "burst schedule length; it repeats afterwards")
+    seed: int = _p(0, "-", "seed of the burst schedule and tremor phase")
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "seed":
+                if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                    raise ValueError(f"interaction seed = {value!r}: must be a whole number >= 0")
+            elif isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"interaction {f.name} = {value!r}: must be a finite number")
+            elif value < 0 and f.name not in _ANY_SIGN:
+                raise ValueError(f"interaction {f.name} = {value!r}: must be >= 0")
+        for lo, hi in (("burst_force_min", "burst_force_max"), ("burst_duration_min", "burst_duration_max"),
+                       ("burst_gap_min", "burst_gap_max")):
+            if getattr(self, lo) > getattr(self, hi):
+                raise ValueError(f"interaction {lo} must not exceed {hi}")
+        checks = (
+            (self.tone_depth < 1.0, "tone_depth must be below 1"),
+            (self.resist_fraction <= 1.0, "resist_fraction must be in [0, 1]"),
+            (min(self.tone_period, self.motion_eps, self.force_limit, self.burst_duration_min) > 0,
+             "tone_period, motion_eps, force_limit and burst_duration_min must be > 0"),
+            (self.horizon > self.burst_duration_max, "horizon must exceed burst_duration_max"),
+            (self.horizon / (self.burst_duration_min + self.burst_gap_min) <= MAX_BURSTS,
+             f"horizon / (burst_duration_min + burst_gap_min) must be <= {MAX_BURSTS} bursts"),
+        )
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(f"interaction: {message}")
+
+
+INTERACTION_PRESETS = MappingProxyType({
+    "none": InteractionConfig(),
+    # Natural interaction of a guided, mostly relaxed arm (paper scenario 1: "moderate interference").
+    "simple-task": InteractionConfig(
+        stiffness=20.0, damping=2.0, burst_force_min=1.0, burst_force_max=3.0,
+        burst_duration_min=0.5, burst_duration_max=1.5, burst_gap_min=2.0, burst_gap_max=6.0,
+        force_limit=8.0),
+    # Continuous contact, stronger and time-varying (paper scenario 2): tone drifts +-30 %, frequent
+    # bursts that mostly resist, a small tremor.
+    "repetitive-task": InteractionConfig(
+        stiffness=40.0, damping=4.0, tone_depth=0.3, tone_period=12.0, burst_force_min=2.0,
+        burst_force_max=5.0, burst_duration_min=0.5, burst_duration_max=2.0, burst_gap_min=0.5,
+        burst_gap_max=3.0, resist_fraction=0.6, tremor_amplitude=0.4, force_limit=15.0),
+})
+
+
+def interaction_preset(name: str, **overrides: Any) -> InteractionConfig:
+    """A preset ("none", "simple-task", "repetitive-task"), optionally with fields replaced."""
+    if name not in INTERACTION_PRESETS:
+        raise ValueError(f"unknown interaction preset {name!r}; valid: {', '.join(INTERACTION_PRESETS)}")
+    valid = {f.name for f in fields(InteractionConfig)}
+    for key in overrides:
+        if key not in valid:
+            raise ValueError(f"unknown interaction field {key!r}; valid: {', '.join(sorted(valid))}")
+    return replace(INTERACTION_PRESETS[name], **overrides)
+
+
+def _draws(config: InteractionConfig) -> tuple[np.ndarray, float]:
+    """The burst table (n, 3) [start s, duration s, signed amplitude N] and the tremor phase (rad)."""
+    c = config
+    rng = np.random.default_rng(c.seed)
+    phase = float(rng.uniform(0.0, 2.0 * math.pi))
+    rows = []
+    start = rng.uniform(c.burst_gap_min, c.burst_gap_max)
+    while True:
+        duration = rng.uniform(c.burst_duration_min, c.burst_duration_max)
+        if start + duration > c.horizon:
+            break
+        sign = -1.0 if rng.random() < c.resist_fraction else 1.0
+        rows.append((start, duration, sign * rng.uniform(c.burst_force_min, c.burst_force_max)))
+        start += duration + rng.uniform(c.burst_gap_min, c.burst_gap_max)
+    return np.array(rows, dtype=np.float64).reshape(-1, 3), phase
+
+
+def burst_schedule(config: InteractionConfig) -> np.ndarray:
+    """Voluntary bursts within one horizon, (n, 3) [start s, duration s, signed amplitude N];
+    positive amplitudes push along the motion, negative ones resist it."""
+    return _draws(config)[0]
+
+
+def pack_interaction(config: InteractionConfig) -> np.ndarray:
+    """The model as the flat vector `interaction_force_k` reads (layout I_*), bursts drawn from seed."""
+    c = config
+    bursts, phase = _draws(c)
+    I = np.zeros(I_SIZE)  # noqa: E741 (the packed-vector name used across the project: P, D, I)
+    I[I_K], I[I_B] = c.stiffness, c.damping
+    I[I_REST_X], I[I_REST_Y] = c.rest_x, c.rest_y
+    I[I_TONE_DEPTH], I[I_TONE_OMEGA] = c.tone_depth, 2.0 * math.pi / c.tone_period
+    I[I_V_EPS] = c.motion_eps
+    I[I_TREMOR_AMP], I[I_TREMOR_OMEGA] = c.tremor_amplitude, 2.0 * math.pi * c.tremor_frequency
+    I[I_TREMOR_PHASE] = phase
+    I[I_TREMOR_UX], I[I_TREMOR_UY] = math.cos(c.tremor_angle), math.sin(c.tremor_angle)
+    I[I_F_MAX], I[I_HORIZON], I[I_N_BURSTS] = c.force_limit, c.horizon, bursts.shape[0]
+    I[I_BURSTS:I_BURSTS + bursts.size] = bursts.ravel()
+    return I
+
+
+@njit
+def interaction_force_k(I: np.ndarray, t: float, x: float, y: float, vx: float,  # noqa: E741
+                        vy: float) -> tuple[float, float]:
+    """Force (fx, fy) in N the hand exerts on the handle at time t (s), handle at (x, y) m moving at
+    (vx, vy) m/s, base frame. No allocation."""
+    tone = 1.0 + I[I_TONE_DEPTH] * math.sin(I[I_TONE_OMEGA] * t)
+    k = I[I_K] * tone
+    b = I[I_B] * tone
+    fx = -k * (x - I[I_REST_X]) - b * vx
+    fy = -k * (y - I[I_REST_Y]) - b * vy
+    tm = t % I[I_HORIZON]
+    a = 0.0
+    for i in range(int(I[I_N_BURSTS])):
+        row = I_BURSTS + 3 * i
+        start = I[row]
+        if start > tm:
+            break
+        duration = I[row + 1]
+        if tm < start + duration:
+            a = I[row + 2] * 0.5 * (1.0 - math.cos(2.0 * math.pi * (tm - start) / duration))
+    speed = math.sqrt(vx * vx + vy * vy + I[I_V_EPS] * I[I_V_EPS])
+    fx += a * vx / speed
+    fy += a * vy / speed
+    tremor = I[I_TREMOR_AMP] * math.sin(I[I_TREMOR_OMEGA] * t + I[I_TREMOR_PHASE])
+    fx += tremor * I[I_TREMOR_UX]
+    fy += tremor * I[I_TREMOR_UY]
+    norm = math.sqrt(fx * fx + fy * fy)
+    if norm > I[I_F_MAX]:
+        scale = I[I_F_MAX] / norm
+        fx *= scale
+        fy *= scale
+    return fx, fy

@@ -1,0 +1,140 @@
+"""The plant interface the RT loop needs, whatever is on the other side (dependency inversion).
+
+The RT tier defines this interface and receives a plant; it never chooses a backend. Backends live
+in `drivers` (virtual FPGA emulation, FPGA-sim process, CAN drives) and are chosen by name through
+`drivers.open_plant`, the way python-can's `BusABC` backends are chosen by `can.Bus(interface=...)`.
+
+One cycle is one `exchange(tau, sensors)`: joint torque setpoints out, the latest sensor sample in,
+written into a preallocated float64 vector whose layout is fixed here (`SENS_*`). Every backend fills
+the same slots, so the controller, the safety checks and the telemetry read one format.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+
+# ------------------------------------------------------------------ sensor vector layout (float64)
+SENS_Q1 = 0  # joint-1 angle from the position counts (rad, controller coordinates)
+SENS_Q2 = 1
+SENS_COUNT1 = 2  # raw position counts as read (whole numbers)
+SENS_COUNT2 = 3
+SENS_EFFORT1 = 4  # motor current (A, motor sign) or joint torque actual (N m): see SENS_EFFORT_KIND
+SENS_EFFORT2 = 5
+SENS_EFFORT_KIND = 6  # EFFORT_CURRENT or EFFORT_TORQUE
+SENS_FX = 7  # handle force sensor, base frame (N)
+SENS_FY = 8
+SENS_STATUS1 = 9  # drive status word per joint (CiA 402 statusword bits; STATUS_*)
+SENS_STATUS2 = 10
+SENS_T = 11  # plant timestamp of this sample (s): virtual time in simulation, drive/bus time on hardware
+SENS_FRESH = 12  # 1.0 if this exchange delivered a new sample, 0.0 if the other slots are the old ones
+SENS_FAULT = 13  # plant fault code (FAULT_*), 0 = none
+SENS_TRUE_Q1 = 14  # true joint state where the plant knows it (simulation); NaN on hardware.
+SENS_TRUE_Q2 = 15  # For metrics and tests only: the controller must never read these.
+SENS_TRUE_DQ1 = 16
+SENS_TRUE_DQ2 = 17
+SENS_SIZE = 18
+
+SENS_NAMES = ("q1", "q2", "count1", "count2", "effort1", "effort2", "effort_kind", "fx", "fy",
+              "status1", "status2", "t", "fresh", "fault", "true_q1", "true_q2", "true_dq1", "true_dq2")
+
+EFFORT_CURRENT = 0.0  # SENS_EFFORT* are measured motor currents (A)
+EFFORT_TORQUE = 1.0  # SENS_EFFORT* are joint torques actual (N m), e.g. CiA 402 0x6077 scaled
+
+# Status words use CiA 402 statusword bits for every backend, so one safety check fits all.
+STATUS_OPERATION_ENABLED = 0x0027  # ready to switch on + switched on + operation enabled + no quick stop
+STATUS_SWITCH_ON_DISABLED = 0x0040  # torque off (before open, after close)
+STATUS_FAULT = 0x0008  # fault bit
+
+FAULT_NONE = 0.0
+FAULT_REJECTED = 1.0  # the plant refused the last setpoint (e.g. FPGA process error reply)
+FAULT_DRIVE = 2.0  # a drive reports a fault (status word fault bit, EMCY)
+FAULT_SENSOR = 3.0  # a sensor reading is invalid (NaN, out of range)
+
+
+class PlantError(RuntimeError):
+    """A plant that cannot be configured, opened or used: the message says what to change."""
+
+
+def new_sensors() -> np.ndarray:
+    """A sensor vector before any sample: all NaN, not fresh, no fault."""
+    s = np.full(SENS_SIZE, math.nan)
+    s[SENS_FRESH] = 0.0
+    s[SENS_FAULT] = FAULT_NONE
+    return s
+
+
+def sensors_dict(sensors: np.ndarray) -> dict[str, float]:
+    """Name -> value of a sensor vector, for logs, tests and status (never in the cycle)."""
+    return {name: float(sensors[k]) for k, name in enumerate(SENS_NAMES)}
+
+
+class Plant(ABC):
+    """A robot the RT loop can drive: open once, exchange once per cycle, close.
+
+    Backends declare their options in `OPTIONS` (see `drivers.Option`) and are constructed with
+    validated keyword arguments only; construction does no I/O. `open()` may block (connect,
+    configure, enable). `exchange()` must return within a bounded budget. `close()` is idempotent and
+    leaves the robot torque-free. A closed plant cannot be reopened: make a new one.
+    """
+
+    kind: str = ""
+    OPTIONS: dict[str, Any] = {}
+
+    def __init__(self) -> None:
+        self._state = "new"
+
+    @property
+    def is_open(self) -> bool:
+        return self._state == "open"
+
+    def open(self) -> None:
+        """Connect, configure and enable the drives; a no-op when already open."""
+        if self._state == "open":
+            return
+        if self._state == "closed":
+            raise PlantError(f"{self.kind} plant was closed; create a new one with drivers.open_plant")
+        self._open()
+        self._state = "open"
+
+    def close(self) -> None:
+        """Torque off and release resources; safe to call at any time, any number of times."""
+        if self._state == "closed":
+            return
+        try:
+            self._close()
+        finally:
+            self._state = "closed"
+
+    @abstractmethod
+    def _open(self) -> None:
+        """Backend part of `open()`; raise PlantError with a clear message on failure."""
+
+    @abstractmethod
+    def _close(self) -> None:
+        """Backend part of `close()`: command zero torque, disable, release. Must not raise."""
+
+    @abstractmethod
+    def exchange(self, tau: np.ndarray, sensors: np.ndarray) -> None:
+        """Send joint torque setpoints `tau` (float64[2], N m) and write the latest sample into
+        `sensors` (float64[SENS_SIZE]) in place. If no new sample arrived within the backend's budget,
+        set sensors[SENS_FRESH] = 0 and leave the other slots as they were. Raises PlantError only
+        when the plant is not open (a programming error, not a runtime condition)."""
+
+    def stats(self) -> dict[str, float]:
+        """Backend counters (timeouts, stale replies, ...) as plain numbers, for status reports."""
+        return {}
+
+    def _require_open(self) -> None:
+        if self._state != "open":
+            raise PlantError(f"{self.kind} plant is {self._state}: call open() before exchange()")
+
+    def __enter__(self) -> Plant:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,533 @@
+"""The wire protocol between the RT daemon and its clients: commands, replies, telemetry fields.
+
+Everything a client needs to talk to the daemon lives here and imports only msgpack and the standard
+library, so the HMI (and any third-party tool) can use it without pulling in numba or numpy. The
+daemon side (`rt_core.server`, `rt_core.telemetry`) uses the same definitions, so the two cannot
+drift apart. The normative description is docs/PROTOCOL.md.
+
+Network input is untrusted: `decode_request` accepts only plain msgpack (no ext types, no object
+construction, no duplicate keys, bounded sizes and nesting), checks every field against a per-command
+schema and rejects NaN/inf and bool-as-int anywhere. Domain checks that need the robot model (task
+parameters: `rt_core.tasks`; gains: `rt_core.control`) belong to the command handler, which runs
+them before it changes any state.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+
+PROTOCOL_VERSION = 1
+
+DEFAULT_COMMAND_ENDPOINT = "tcp://127.0.0.1:5555"
+DEFAULT_TELEMETRY_ENDPOINT = "tcp://127.0.0.1:5556"
+TOPIC_STATE = b"itbot/state"
+TOPIC_STATUS = b"itbot/status"
+
+MAX_REQUEST_BYTES = 64 * 1024  # larger request frames get a TOO_LARGE error reply
+MAX_TELEMETRY_BYTES = 16 * 1024 * 1024  # client-side bound when decoding telemetry messages
+MAX_PARAM_DEPTH = 4  # nesting allowed inside free-form task parameters
+MAX_NAME_LEN = 64
+MAX_TEXT_LEN = 256
+MAX_MESSAGE_LEN = 500  # error messages are truncated to this many characters
+GAIN_MAX = 1.0e6  # protocol-level sanity bound; rt_core.control enforces the real limits
+
+# --- error codes (the "code" of an error reply) -------------------------------------------------
+BAD_MSGPACK = "BAD_MSGPACK"  # not decodable as plain msgpack (garbage, ext types, trailing bytes, ...)
+NOT_A_MAP = "NOT_A_MAP"  # decodable, but the top-level value is not a map
+BAD_REQUEST = "BAD_REQUEST"  # a map, but not a request: missing/ill-typed cmd, id, args, unknown keys
+UNKNOWN_COMMAND = "UNKNOWN_COMMAND"  # cmd is a string naming no command
+BAD_ARGS = "BAD_ARGS"  # args do not match the command's schema, or fail the handler's domain checks
+INVALID_STATE = "INVALID_STATE"  # well-formed, but not allowed in the daemon's current mode
+REJECTED = "REJECTED"  # refused for another reason (e.g. an active fault still present on reset)
+TOO_LARGE = "TOO_LARGE"  # the request frame exceeds the size limit
+BUSY = "BUSY"  # the daemon cannot take the command now (e.g. a previous one is still pending)
+TIMEOUT = "TIMEOUT"  # the RT loop did not acknowledge the command in time
+NOT_CONTROLLER = "NOT_CONTROLLER"  # reserved: the client does not hold the control lease
+RATE_LIMITED = "RATE_LIMITED"  # reserved: the client exceeds its request rate
+INTERNAL = "INTERNAL"  # a bug on the daemon side; the server keeps serving
+ERROR_CODES = frozenset({
+    BAD_MSGPACK, NOT_A_MAP, BAD_REQUEST, UNKNOWN_COMMAND, BAD_ARGS, INVALID_STATE, REJECTED, TOO_LARGE,
+    BUSY, TIMEOUT, NOT_CONTROLLER, RATE_LIMITED, INTERNAL,
+})
+BAD_MESSAGE = "BAD_MESSAGE"  # client side only: a reply or telemetry message that breaks the protocol
+
+# --- daemon modes (telemetry "mode" carries the code, itbot/status also the name) ----------------
+MODE_IDLE = 0  # drives disabled, no torque
+MODE_ENABLED = 1  # drives enabled, holding position
+MODE_RUNNING = 2  # executing a task
+MODE_STOPPING = 3  # smooth stop of a task in progress, ends in ENABLED
+MODE_FAULT = 4  # a safety check tripped; torque off until reset
+MODE_ESTOP = 5  # emergency stop requested; torque off until reset
+MODE_NAMES = {
+    MODE_IDLE: "IDLE", MODE_ENABLED: "ENABLED", MODE_RUNNING: "RUNNING", MODE_STOPPING: "STOPPING",
+    MODE_FAULT: "FAULT", MODE_ESTOP: "ESTOP",
+}
+MODE_CODES = {name: code for code, name in MODE_NAMES.items()}
+ANY_MODE = tuple(MODE_NAMES)
+
+_NAME_RE = re.compile(r"[a-z][a-z0-9_]{0,63}")
+_CLIENT_RE = re.compile(r"[A-Za-z0-9_.:@/-]{1,64}")
+_TOP_LEVEL_KEYS = frozenset({"cmd", "id", "args", "client", "lease"})
+
+
+class ProtocolError(Exception):
+    """A request (or reply) that breaks the protocol; `code` is one of the error codes above."""
+
+    def __init__(self, code: str, message: str, id: int | None = None) -> None:
+        if code not in ERROR_CODES and code != BAD_MESSAGE:
+            raise ValueError(f"unknown error code {code!r}")
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message[:MAX_MESSAGE_LEN]
+        self.id = id
+
+
+# --- command schemas ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Arg:
+    """One argument of a command.
+
+    kind: "number" (int or float, converted to float), "int", "bool", "name" (lower-case
+    identifier), "text" (free string), "choice" (one of `choices`), "vec2" (list of exactly two
+    numbers), "params" (free-form map, checked for plainness and finiteness only; its meaning is the
+    handler's business).
+    """
+
+    kind: str
+    required: bool = False
+    lo: float = -math.inf
+    hi: float = math.inf
+    choices: tuple[str, ...] = ()
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class CommandSpec:
+    """A command's arguments and the daemon modes it is expected to be accepted in.
+
+    `modes` is the protocol's expectation, the daemon's state machine is the authority.
+    `needs_lease` marks the commands that will require the control lease (a later issue);
+    e-stop never will.
+    """
+
+    name: str
+    doc: str
+    modes: tuple[int, ...] = ANY_MODE
+    args: Mapping[str, Arg] = field(default_factory=dict)
+    require_one_of: tuple[str, ...] = ()
+    needs_lease: bool = True
+
+
+_GAIN = dict(lo=0.0, hi=GAIN_MAX)
+COMMANDS: dict[str, CommandSpec] = {c.name: c for c in (
+    CommandSpec("status", "daemon mode, faults, controller, task and loop statistics", needs_lease=False),
+    CommandSpec("get_config", "parameters, controller configuration, endpoints and limits",
+                needs_lease=False),
+    CommandSpec("heartbeat", "liveness check; will renew the control lease", needs_lease=False),
+    CommandSpec("enable", "enable the drives and hold the current position", (MODE_IDLE,)),
+    CommandSpec("disable", "disable the drives (torque off)", (MODE_ENABLED,)),
+    CommandSpec("start", "start a task; its parameters are validated before the mode changes",
+                (MODE_ENABLED,),
+                {"task": Arg("name", required=True, doc="task name (rt_core.tasks)"),
+                 "params": Arg("params", doc="task parameters (rt_core.tasks validates them)")}),
+    CommandSpec("stop", "smooth stop of the running task, then hold (ENABLED)",
+                (MODE_RUNNING, MODE_STOPPING)),
+    CommandSpec("estop", "emergency stop: torque off now, from any mode", ANY_MODE,
+                {"reason": Arg("text", doc="free text for the log")}, needs_lease=False),
+    CommandSpec("reset", "clear a fault or e-stop once its cause is gone; ends in IDLE",
+                (MODE_FAULT, MODE_ESTOP)),
+    CommandSpec("set_gains", "FBC gains per joint (rt_core.control validates them)",
+                (MODE_IDLE, MODE_ENABLED, MODE_RUNNING),
+                {"kp": Arg("vec2", doc="1/s^2", **_GAIN), "kd": Arg("vec2", doc="1/s", **_GAIN)},
+                require_one_of=("kp", "kd")),
+    CommandSpec("set_controller", "choose FBC or FBC + DFK (and optionally a preset)",
+                (MODE_IDLE, MODE_ENABLED),
+                {"kind": Arg("choice", required=True, choices=("fbc", "fbc_dfk")),
+                 "preset": Arg("name", doc="controller preset, e.g. paper or tuned")}),
+)}
+
+
+@dataclass(frozen=True)
+class Request:
+    """A validated request. `args` holds only schema-checked values (numbers as float);
+    `peer` is filled in by the server from the transport (never from the wire)."""
+
+    cmd: str
+    args: dict[str, Any]
+    id: int | None = None
+    client: str | None = None
+    lease: str | None = None
+    peer: str | None = None
+
+
+def _kind_name(value: Any) -> str:
+    """The msgpack type name of a decoded value, for error messages."""
+    if isinstance(value, bytes):
+        return "bin"
+    if isinstance(value, bool):
+        return "bool"
+    return {int: "int", float: "float", str: "str", list: "array", dict: "map", type(None): "nil"}.get(
+        type(value), type(value).__name__)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _no_duplicate_keys(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
+    """Map hook: a duplicated key would make two parsers read two different requests."""
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        raise ValueError("duplicate map key")
+    return out
+
+
+def _unpack(frame: bytes, max_bytes: int, pairs_hook: bool) -> Any:
+    """Plain msgpack only: str as str, bin as bytes, no ext/timestamp types, no trailing bytes."""
+    try:
+        return msgpack.unpackb(
+            frame, raw=False, strict_map_key=True, use_list=True, max_ext_len=0,
+            max_str_len=max_bytes, max_bin_len=max_bytes, max_array_len=max_bytes, max_map_len=max_bytes,
+            object_pairs_hook=_no_duplicate_keys if pairs_hook else None)
+    except Exception as exc:  # msgpack reports malformed input through several exception types
+        raise ProtocolError(BAD_MSGPACK, f"not plain msgpack: {type(exc).__name__}: {exc}") from None
+
+
+def _check_number(name: str, value: Any, arg: Arg) -> float:
+    if not _is_number(value):
+        raise ProtocolError(BAD_ARGS, f"{name}: expected a number, got {_kind_name(value)}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ProtocolError(BAD_ARGS, f"{name}: not finite ({x})")
+    if not arg.lo <= x <= arg.hi:
+        raise ProtocolError(BAD_ARGS, f"{name}: {x} outside [{arg.lo}, {arg.hi}]")
+    return x
+
+
+def _check_string(name: str, value: Any, max_len: int) -> str:
+    if not isinstance(value, str):
+        raise ProtocolError(BAD_ARGS, f"{name}: expected a string, got {_kind_name(value)}")
+    if len(value) > max_len:
+        raise ProtocolError(BAD_ARGS, f"{name}: longer than {max_len} characters")
+    return value
+
+
+def _check_params(name: str, value: Any, depth: int) -> Any:
+    """Free-form values: maps with identifier keys, arrays, finite numbers, bools and strings."""
+    if depth > MAX_PARAM_DEPTH:
+        raise ProtocolError(BAD_ARGS, f"{name}: nested deeper than {MAX_PARAM_DEPTH}")
+    if isinstance(value, bool):
+        return value
+    if _is_number(value):
+        return _check_number(name, value, Arg("number")) if isinstance(value, float) else value
+    if isinstance(value, str):
+        return _check_string(name, value, MAX_TEXT_LEN)
+    if isinstance(value, list):
+        return [_check_params(f"{name}[{i}]", v, depth + 1) for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str) or not _NAME_RE.fullmatch(k):
+                raise ProtocolError(BAD_ARGS, f"{name}: key {k!r} is not a lower-case identifier")
+            out[k] = _check_params(f"{name}.{k}", v, depth + 1)
+        return out
+    raise ProtocolError(BAD_ARGS, f"{name}: {_kind_name(value)} values are not allowed")
+
+
+def _check_arg(name: str, value: Any, arg: Arg) -> Any:
+    """One argument against its schema; returns the normalised value."""
+    if arg.kind == "number":
+        return _check_number(name, value, arg)
+    if arg.kind == "int":
+        if not _is_int(value):
+            raise ProtocolError(BAD_ARGS, f"{name}: expected an int, got {_kind_name(value)}")
+        if not arg.lo <= value <= arg.hi:
+            raise ProtocolError(BAD_ARGS, f"{name}: {value} outside [{arg.lo}, {arg.hi}]")
+        return value
+    if arg.kind == "bool":
+        if not isinstance(value, bool):
+            raise ProtocolError(BAD_ARGS, f"{name}: expected a bool, got {_kind_name(value)}")
+        return value
+    if arg.kind == "name":
+        if not _NAME_RE.fullmatch(_check_string(name, value, MAX_NAME_LEN)):
+            raise ProtocolError(BAD_ARGS, f"{name}: {value!r} is not a lower-case identifier")
+        return value
+    if arg.kind == "text":
+        return _check_string(name, value, MAX_TEXT_LEN)
+    if arg.kind == "choice":
+        if _check_string(name, value, MAX_NAME_LEN) not in arg.choices:
+            raise ProtocolError(BAD_ARGS, f"{name}: {value!r} not one of {list(arg.choices)}")
+        return value
+    if arg.kind == "vec2":
+        if not isinstance(value, list) or len(value) != 2:
+            raise ProtocolError(BAD_ARGS, f"{name}: expected an array of 2 numbers")
+        return [_check_number(f"{name}[{i}]", v, arg) for i, v in enumerate(value)]
+    if arg.kind == "params":
+        if not isinstance(value, dict):
+            raise ProtocolError(BAD_ARGS, f"{name}: expected a map, got {_kind_name(value)}")
+        return _check_params(name, value, 1)
+    raise AssertionError(f"schema bug: unknown kind {arg.kind!r}")
+
+
+def validate_args(cmd: str, args: Any) -> dict[str, Any]:
+    """Check `args` against the schema of `cmd`; returns normalised args or raises BAD_ARGS."""
+    spec = COMMANDS[cmd]
+    if not isinstance(args, dict):
+        raise ProtocolError(BAD_ARGS, f"args: expected a map, got {_kind_name(args)}")
+    out = {}
+    for name, value in args.items():
+        if not isinstance(name, str) or name not in spec.args:
+            raise ProtocolError(BAD_ARGS, f"{cmd}: unknown argument {name!r} (expected {sorted(spec.args)})")
+        out[name] = _check_arg(name, value, spec.args[name])
+    missing = [n for n, a in spec.args.items() if a.required and n not in out]
+    if missing:
+        raise ProtocolError(BAD_ARGS, f"{cmd}: missing argument(s) {missing}")
+    if spec.require_one_of and not any(n in out for n in spec.require_one_of):
+        raise ProtocolError(BAD_ARGS, f"{cmd}: needs at least one of {list(spec.require_one_of)}")
+    return out
+
+
+def _optional_string(obj: dict, key: str, pattern: re.Pattern[str], req_id: int | None) -> str | None:
+    if key not in obj:
+        return None
+    value = obj[key]
+    if not isinstance(value, str) or not pattern.fullmatch(value):
+        raise ProtocolError(BAD_REQUEST, f"{key}: expected a string matching {pattern.pattern}", req_id)
+    return value
+
+
+def decode_request(frame: bytes, max_bytes: int = MAX_REQUEST_BYTES) -> Request:
+    """Decode and validate one request frame; raises ProtocolError (carrying the request id when it
+    could be read) for anything that is not a valid request."""
+    if len(frame) > max_bytes:
+        raise ProtocolError(TOO_LARGE, f"request of {len(frame)} bytes exceeds {max_bytes}")
+    obj = _unpack(frame, max_bytes, pairs_hook=True)
+    if not isinstance(obj, dict):
+        raise ProtocolError(NOT_A_MAP, f"request must be a map, got {_kind_name(obj)}")
+    req_id = obj.get("id")
+    if req_id is not None and not _is_int(req_id):
+        raise ProtocolError(BAD_REQUEST, f"id: expected an int, got {_kind_name(req_id)}")
+    for key in obj:
+        if not isinstance(key, str):
+            raise ProtocolError(BAD_REQUEST, f"map keys must be strings, got {_kind_name(key)}", req_id)
+        if key not in _TOP_LEVEL_KEYS:
+            raise ProtocolError(BAD_REQUEST, f"unknown key {key!r} (allowed: {sorted(_TOP_LEVEL_KEYS)})",
+                                req_id)
+    cmd = obj.get("cmd")
+    if not isinstance(cmd, str):
+        raise ProtocolError(BAD_REQUEST, f"cmd: expected a string, got {_kind_name(cmd)}", req_id)
+    if cmd not in COMMANDS:
+        raise ProtocolError(UNKNOWN_COMMAND, f"unknown command {cmd[:MAX_NAME_LEN]!r}", req_id)
+    client = _optional_string(obj, "client", _CLIENT_RE, req_id)
+    lease = _optional_string(obj, "lease", _CLIENT_RE, req_id)
+    try:
+        args = validate_args(cmd, obj.get("args", {}))
+    except ProtocolError as exc:
+        raise ProtocolError(exc.code, exc.message, req_id) from None
+    return Request(cmd=cmd, args=args, id=req_id, client=client, lease=lease)
+
+
+# --- encoding -----------------------------------------------------------------------------------
+def to_plain(value: Any) -> Any:
+    """Copy `value` into plain msgpack types (nil, bool, int, float, str, array, map with str keys).
+
+    Array-likes with `tolist()` (numpy arrays and scalars) are converted; bytes and other objects
+    raise TypeError, so bin/ext never reach the wire.
+    """
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, (list, tuple)):
+        return [to_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise TypeError(f"map key {k!r} is not a string")
+            out[k] = to_plain(v)
+        return out
+    if hasattr(value, "tolist") and not isinstance(value, (bytes, bytearray)):
+        return to_plain(value.tolist())
+    raise TypeError(f"{type(value).__name__} is not a plain protocol value")
+
+
+def encode_request(cmd: str, args: Mapping[str, Any] | None = None, *, id: int | None = None,
+                   client: str | None = None, lease: str | None = None) -> bytes:
+    """A request frame (client side); the server validates it."""
+    msg: dict[str, Any] = {"cmd": cmd}
+    if id is not None:
+        msg["id"] = id
+    if args:
+        msg["args"] = to_plain(args)
+    if client is not None:
+        msg["client"] = client
+    if lease is not None:
+        msg["lease"] = lease
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def encode_reply_ok(req_id: int | None, result: Any = None) -> bytes:
+    """A success reply; `result` must be plain (see `to_plain`), else TypeError."""
+    return msgpack.packb({"ok": True, "id": req_id, "result": to_plain(result)}, use_bin_type=True)
+
+
+def encode_reply_error(req_id: int | None, code: str, message: str) -> bytes:
+    """An error reply with one of ERROR_CODES."""
+    if code not in ERROR_CODES:
+        raise ValueError(f"unknown error code {code!r}")
+    return msgpack.packb({"ok": False, "id": req_id,
+                          "error": {"code": code, "message": str(message)[:MAX_MESSAGE_LEN]}},
+                         use_bin_type=True)
+
+
+@dataclass(frozen=True)
+class Reply:
+    """A decoded reply (client side): `result` when ok, else `code` and `message`."""
+
+    ok: bool
+    id: int | None
+    result: Any = None
+    code: str | None = None
+    message: str | None = None
+
+    def unwrap(self) -> Any:
+        """The result, or the error raised as ProtocolError."""
+        if not self.ok:
+            raise ProtocolError(self.code or INTERNAL, self.message or "", self.id)
+        return self.result
+
+
+def decode_reply(frame: bytes, max_bytes: int = MAX_TELEMETRY_BYTES) -> Reply:
+    """Decode a reply frame (client side); raises ProtocolError(BAD_MESSAGE) if it breaks the protocol."""
+    try:
+        obj = _unpack(frame, max_bytes, pairs_hook=False)
+    except ProtocolError as exc:
+        raise ProtocolError(BAD_MESSAGE, exc.message) from None
+    if not isinstance(obj, dict) or not isinstance(obj.get("ok"), bool) or "id" not in obj:
+        raise ProtocolError(BAD_MESSAGE, "reply must be a map with bool 'ok' and 'id'")
+    if obj["ok"]:
+        return Reply(True, obj["id"], obj.get("result"))
+    err = obj.get("error")
+    code = err.get("code") if isinstance(err, dict) else None
+    if not (isinstance(code, str) and code in ERROR_CODES and isinstance(err.get("message"), str)):
+        raise ProtocolError(BAD_MESSAGE, "error reply needs error.code (known) and error.message (string)")
+    return Reply(False, obj["id"], None, err["code"], err["message"])
+
+
+# --- telemetry ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StateField:
+    """One key of an "itbot/state" sample: `width` 1 is a number, 2 a list of two numbers."""
+
+    key: str
+    width: int
+    unit: str
+    doc: str
+
+
+STATE_FIELDS: tuple[StateField, ...] = (
+    StateField("t", 1, "s", "time since daemon start (monotonic clock)"),
+    StateField("seq", 1, "-", "cycle counter, +1 per RT cycle; gaps are dropped samples"),
+    StateField("mode", 1, "-", "mode code (MODE_NAMES)"),
+    StateField("q", 2, "rad", "measured joint angles (what the controller sees)"),
+    StateField("q_true", 2, "rad", "true joint angles when the plant knows them (simulation), else NaN"),
+    StateField("q_ref", 2, "rad", "reference joint angles"),
+    StateField("dq_ref", 2, "rad/s", "reference joint velocities"),
+    StateField("ddq_ref", 2, "rad/s^2", "reference joint accelerations"),
+    StateField("q_hat", 2, "rad", "estimated joint angles"),
+    StateField("dq_hat", 2, "rad/s", "estimated joint velocities"),
+    StateField("d_hat", 2, "rad/s^2", "estimated lumped disturbance (DFK), 0 without DFK"),
+    StateField("tau", 2, "N*m", "commanded joint torques (after saturation)"),
+    StateField("i_ref", 2, "A", "motor current setpoints"),
+    StateField("i_meas", 2, "A", "measured motor currents, NaN if the plant has none"),
+    StateField("force", 2, "N", "handle force sensor, base frame"),
+    StateField("x", 2, "m", "end-effector position from the measured angles, base frame"),
+    StateField("x_ref", 2, "m", "end-effector reference position, base frame"),
+    StateField("fault", 1, "-", "active fault code, 0 = none (names in itbot/status)"),
+    StateField("late_us", 1, "us", "start of this cycle after its deadline"),
+    StateField("period_us", 1, "us", "time since the start of the previous cycle"),
+    StateField("exec_us", 1, "us", "work time of the previous cycle (read, step, write)"),
+)
+STATE_INT_KEYS = frozenset({"seq", "mode", "fault"})  # sent as msgpack ints
+STATE_OFFSETS = {f.key: sum(g.width for g in STATE_FIELDS[:i]) for i, f in enumerate(STATE_FIELDS)}
+STATE_WIDTH = sum(f.width for f in STATE_FIELDS)
+
+
+def decode_state(payload: bytes, max_bytes: int = MAX_TELEMETRY_BYTES) -> list[dict[str, Any]]:
+    """An "itbot/state" payload as its list of samples; each has at least int "seq" and number "t"
+    (newer daemons may add keys). Raises ProtocolError(BAD_MESSAGE)."""
+    try:
+        batch = _unpack(payload, max_bytes, pairs_hook=False)
+    except ProtocolError as exc:
+        raise ProtocolError(BAD_MESSAGE, exc.message) from None
+    if not isinstance(batch, list):
+        raise ProtocolError(BAD_MESSAGE, "itbot/state payload must be an array of samples")
+    for sample in batch:
+        if not (isinstance(sample, dict) and _is_int(sample.get("seq")) and _is_number(sample.get("t"))):
+            raise ProtocolError(BAD_MESSAGE, "each sample must be a map with int 'seq' and number 't'")
+    return batch
+
+
+def decode_status(payload: bytes, max_bytes: int = MAX_TELEMETRY_BYTES) -> dict[str, Any]:
+    """An "itbot/status" payload as its map. Raises ProtocolError(BAD_MESSAGE)."""
+    try:
+        status = _unpack(payload, max_bytes, pairs_hook=False)
+    except ProtocolError as exc:
+        raise ProtocolError(BAD_MESSAGE, exc.message) from None
+    if not isinstance(status, dict):
+        raise ProtocolError(BAD_MESSAGE, "itbot/status payload must be a map")
+    return status
+
+
+class SeqTracker:
+    """Counts received samples and the gaps in their cycle counters (the visible side of drops)."""
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.received = 0
+        self.missing = 0  # samples skipped over by gaps
+        self.gaps = 0  # number of gaps
+        self.backwards = 0  # seq not above the last one: duplicate, reorder or daemon restart
+
+    def update(self, seq: int) -> int:
+        """Record one sample; returns how many samples are missing just before it."""
+        self.received += 1
+        gap = 0
+        if self.last is not None:
+            if seq <= self.last:
+                self.backwards += 1
+            elif seq > self.last + 1:
+                gap = seq - self.last - 1
+                self.gaps += 1
+                self.missing += gap
+        self.last = seq
+        return gap
+
+
+def is_local_endpoint(endpoint: str) -> bool:
+    """True for ipc://, inproc:// and tcp:// on a loopback address: the only endpoints that may be
+    bound without authentication (CURVE comes with a later issue)."""
+    transport, sep, rest = endpoint.partition("://")
+    if not sep:
+        return False
+    if transport in ("ipc", "inproc"):
+        return True
+    if transport != "tcp":
+        return False
+    host = rest.rpartition(":")[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

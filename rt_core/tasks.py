@@ -1,0 +1,253 @@
+"""The therapy tasks the daemon's `start` command and the HMI (`itbot hmi run TASK --param k=v`) run.
+
+A task is a name, a description, typed parameters with units and ranges, and a builder that turns
+checked values into a `Trajectory`. `build_task` is the only way in: it rejects unknown names and
+bad values with a `TaskError` that names the offender and lists what is valid, builds the trajectory
+from the robot's current position, and runs `trajectory.validate` on it, all before anything moves.
+
+Every task starts exactly at q_start: when the task's first point is elsewhere, a slow joint-space
+approach move (`trajectory.approach`) is prepended, so a task can be started from wherever the last
+one ended. Parameter values may be numbers or their text (as typed on a command line).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from rt_core import trajectory as tr
+from rt_core.model import forward_kinematics
+from rt_core.params import ItbotParams
+from rt_core.trajectory import Trajectory, TrajectoryError
+
+_SAME_POINT = 1e-9
+"""A task's first sample within this (rad) of q_start needs no approach move."""
+
+
+class TaskError(ValueError):
+    """An unknown task or parameter, or a parameter value of the wrong type or out of range."""
+
+
+def _choice_key(value: Any) -> str | None:
+    """Text of a choice value; integers and integer text are written signed, so 1, "1", "+1" match."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return f"{value:+d}"
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            return f"{int(text):+d}"
+        except ValueError:
+            return text
+    return None
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One task parameter: type "float" | "int" | "choice", default, unit, inclusive range, help."""
+
+    type: str
+    default: float | int | str
+    unit: str = "-"
+    min: float | None = None
+    max: float | None = None
+    help: str = ""
+    choices: tuple[str, ...] = ()
+
+    def coerce(self, value: Any, where: str) -> float | int | str:
+        """The checked value, or TaskError naming `where` (task and parameter)."""
+        if self.type == "choice":
+            key = _choice_key(value)
+            if key not in self.choices:
+                raise TaskError(f"{where} = {value!r}: must be one of {', '.join(self.choices)}")
+            return key
+        number = self._number(value, where)
+        if not math.isfinite(number):
+            raise TaskError(f"{where} = {value!r}: must be finite")
+        if (self.min is not None and number < self.min) or (self.max is not None and number > self.max):
+            raise TaskError(f"{where} = {value!r}: must be in [{self.min}, {self.max}] {self.unit}")
+        return number
+
+    def _number(self, value: Any, where: str) -> float | int:
+        kind = "a whole number" if self.type == "int" else "a number"
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+            raise TaskError(f"{where} = {value!r}: must be {kind}")
+        try:
+            number = float(value) if self.type == "float" else int(value)
+        except (ValueError, OverflowError):
+            raise TaskError(f"{where} = {value!r}: must be {kind}") from None
+        if self.type == "int" and isinstance(value, float) and number != value:
+            raise TaskError(f"{where} = {value!r}: must be {kind}")
+        return number
+
+    def to_json(self) -> dict[str, Any]:
+        return {"type": self.type, "default": self.default, "unit": self.unit, "min": self.min,
+                "max": self.max, "choices": list(self.choices), "help": self.help}
+
+
+Builder = Callable[[dict[str, Any], ItbotParams, np.ndarray], Trajectory]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A task: what it does, its parameters in display order, and how to build it."""
+
+    description: str
+    params: Mapping[str, ParamSpec]
+    builder: Builder
+    limits_lifted: bool = False
+
+
+# ---------------------------------------------------------------- builders
+
+
+def _from_start(name: str, q_start: np.ndarray, segments: list[Trajectory], p: ItbotParams) -> Trajectory:
+    """The segments, preceded by an approach from rest at q_start to their first state if needed."""
+    first = segments[0]
+    if np.max(np.abs(first.q[0] - q_start)) > _SAME_POINT or np.any(first.dq[0] != 0.0):
+        segments = [tr.approach(q_start, first.q[0], p, first.dq[0], first.ddq[0]), *segments]
+    return tr.concatenate(segments, p, name)
+
+
+def _out_and_back(v: dict[str, Any], p: ItbotParams, q_start: np.ndarray, name: str) -> Trajectory:
+    a, b, elbow = (v["x0"], v["y0"]), (v["x1"], v["y1"]), int(v["elbow"])
+    out = tr.min_jerk_cartesian(a, b, v["move_time"], p, elbow, v["dwell"], name="out")
+    back = tr.min_jerk_cartesian(b, a, v["move_time"], p, elbow, v["dwell"], name="back")
+    return _from_start(name, q_start, [out, back] * v.get("cycles", 1), p)
+
+
+def _reach(v: dict[str, Any], p: ItbotParams, q_start: np.ndarray) -> Trajectory:
+    here = forward_kinematics(q_start, p)
+    line = tr.min_jerk_cartesian(here, (v["x"], v["y"]), v["move_time"], p, int(v["elbow"]), v["dwell"],
+                                 name="reach")
+    return _from_start("reach", q_start, [line], p)
+
+
+def _joint_move(v: dict[str, Any], p: ItbotParams, q_start: np.ndarray) -> Trajectory:
+    target = np.radians([v["q1_deg"], v["q2_deg"]])
+    return tr.min_jerk_joint(q_start, target, v["move_time"], p, v["dwell"], name="joint-move")
+
+
+def _hold(v: dict[str, Any], p: ItbotParams, q_start: np.ndarray) -> Trajectory:
+    return tr.hold(q_start, v["duration"], p)
+
+
+def _paper(v: dict[str, Any], p: ItbotParams, q_start: np.ndarray) -> Trajectory:
+    return _from_start("paper-sinusoid", q_start, [tr.paper_sinusoid(v["duration"], p)], p)
+
+
+# ---------------------------------------------------------------- registry
+
+_X = dict(type="float", unit="m", min=-0.55, max=0.55)
+_Y = dict(type="float", unit="m", min=0.10, max=0.55)
+_ELBOW = ParamSpec("choice", "+1", choices=("+1", "-1"),
+                   help="IK branch: +1 gives q2 in [0, 180] deg (elbow counter-clockwise of the "
+                        "base-to-handle line, above it for x > 0), -1 the mirror image")
+
+
+def _time(default: float, what: str) -> ParamSpec:
+    return ParamSpec("float", default, "s", 0.5, 60.0, f"duration of {what} (minimum jerk)")
+
+
+def _dwell(default: float) -> ParamSpec:
+    return ParamSpec("float", default, "s", 0.0, 60.0, "pause at rest after each move")
+
+
+def _reach_params(move_time: float, dwell: float) -> dict[str, ParamSpec]:
+    return {
+        "x0": ParamSpec(default=0.15, help="start/return point x (near the patient)", **_X),
+        "y0": ParamSpec(default=0.25, help="start/return point y", **_Y),
+        "x1": ParamSpec(default=0.35, help="far point x (arm extended)", **_X),
+        "y1": ParamSpec(default=0.25, help="far point y", **_Y),
+        "elbow": _ELBOW,
+        "move_time": _time(move_time, "each one-way move"),
+        "dwell": _dwell(dwell),
+    }
+
+
+def _spec(description: str, params: dict[str, ParamSpec], builder: Builder,
+          limits_lifted: bool = False) -> TaskSpec:
+    return TaskSpec(description, MappingProxyType(params), builder, limits_lifted)
+
+
+TASKS: Mapping[str, TaskSpec] = MappingProxyType({
+    "simple": _spec(
+        "guided flexion/extension: one straight out-and-back reach (x0,y0) -> (x1,y1) -> (x0,y0) of "
+        "the handle, minimum jerk, with a dwell at each end (paper section 6, scenario 1)",
+        _reach_params(3.0, 1.0), lambda v, p, q: _out_and_back(v, p, q, "simple")),
+    "repetitive": _spec(
+        "the simple task's reach repeated for `cycles` continuous cycles (paper section 6, scenario 2)",
+        {**_reach_params(2.0, 0.0),
+         "cycles": ParamSpec("int", 5, "-", 1, 100, "number of out-and-back cycles")},
+        lambda v, p, q: _out_and_back(v, p, q, "repetitive")),
+    "reach": _spec(
+        "straight line of the handle from where it is to the target (x, y), minimum jerk, then hold",
+        {"x": ParamSpec(default=0.30, help="target x", **_X),
+         "y": ParamSpec(default=0.35, help="target y", **_Y),
+         "elbow": _ELBOW, "move_time": _time(2.5, "the reach"), "dwell": _dwell(1.0)},
+        _reach),
+    "joint-move": _spec(
+        "minimum-jerk move in joint space to (q1_deg, q2_deg), given in degrees, then hold",
+        {"q1_deg": ParamSpec("float", 0.0, "deg", -85.0, 85.0, "joint 1 target"),
+         "q2_deg": ParamSpec("float", 90.0, "deg", -180.0, 180.0, "joint 2 target"),
+         "move_time": _time(3.0, "the move"), "dwell": _dwell(0.5)},
+        _joint_move),
+    "hold": _spec(
+        "stand still where the robot is",
+        {"duration": ParamSpec("float", 5.0, "s", 0.0, 600.0, "how long to hold")},
+        _hold),
+    "paper-sinusoid": _spec(
+        "the paper's simulation reference [0.2 + 2 sin t, 0.1 + 2 cos t] rad after an approach move; "
+        "joint 1 leaves its +-85 deg range: simulation only, needs allow_limits_lifted",
+        {"duration": ParamSpec("float", 20.0, "s", 1.0, 120.0, "length of the sinusoid")},
+        _paper, limits_lifted=True),
+})
+
+
+def build_task(name: str, params: Mapping[str, Any] | None, robot_params: ItbotParams, q_start: ArrayLike,
+               allow_limits_lifted: bool = False) -> Trajectory:
+    """The validated trajectory of task `name` with `params` (missing ones take their defaults),
+    starting from the robot's position q_start (rad). Raises TaskError for the request,
+    TrajectoryError for a motion that the robot cannot or must not make."""
+    spec = TASKS.get(name) if isinstance(name, str) else None
+    if spec is None:
+        raise TaskError(f"unknown task {name!r}; valid: {', '.join(TASKS)}")
+    if spec.limits_lifted and not allow_limits_lifted:
+        raise TaskError(f"task '{name}' leaves the joint limits and is for simulation only; "
+                        "it must be allowed explicitly (allow_limits_lifted)")
+    params = {} if params is None else params
+    if not isinstance(params, Mapping):
+        raise TaskError(f"task '{name}': parameters must be a mapping of name -> value, got {params!r}")
+    for key in params:
+        if key not in spec.params:
+            raise TaskError(f"task '{name}': unknown parameter {key!r}; valid: {', '.join(spec.params)}")
+    values = {k: ps.coerce(params.get(k, ps.default), f"task '{name}' parameter '{k}'")
+              for k, ps in spec.params.items()}
+    q0 = np.asarray(q_start, dtype=np.float64)
+    if q0.shape != (2,) or not np.all(np.isfinite(q0)):
+        raise TaskError(f"task '{name}': q_start must be two finite joint angles (rad), got {q_start!r}")
+    try:
+        traj = spec.builder(values, robot_params, q0)
+    except TrajectoryError as exc:
+        raise TrajectoryError(f"task '{name}': {exc}") from None
+    tr.validate(traj, robot_params, q_start=q0)
+    return traj
+
+
+def task_catalog() -> dict[str, Any]:
+    """Every task and parameter, and the validation rules, as plain JSON (get_config, HMI help)."""
+    return {
+        "tasks": {name: {"description": s.description, "limits_lifted": s.limits_lifted,
+                         "params": {k: ps.to_json() for k, ps in s.params.items()}}
+                  for name, s in TASKS.items()},
+        "rules": {"start_tol_rad": tr.START_TOL, "rest_tol_rad_s": tr.REST_TOL,
+                  "singularity_ratio": tr.SINGULARITY_RATIO, "max_duration_s": tr.MAX_DURATION,
+                  "approach_speed_rad_s": tr.APPROACH_SPEED, "approach_min_time_s": tr.APPROACH_MIN_TIME},
+    }
