@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -91,6 +91,15 @@ def check_vec2(value: Any) -> tuple[float, float]:
     if not isinstance(value, (list, tuple)) or len(value) != 2:
         raise TypeError("expected two numbers, e.g. [0.1, -0.2]")
     return (check_float()(value[0]), check_float()(value[1]))
+
+
+def check_choice(choices: Sequence[str]) -> Callable[[Any], str]:
+    """One of the given names."""
+    def check(value: Any) -> str:
+        if value not in choices:
+            raise ValueError(f"expected one of {', '.join(choices)}")
+        return value
+    return check
 
 
 def check_bool(value: Any) -> bool:

@@ -16,8 +16,8 @@ struct (valid msgpack) into a preallocated buffer; only the reply is decoded wit
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import math
+import os
 import select
 import shutil
 import signal
@@ -29,10 +29,21 @@ import time
 import weakref
 from typing import Any
 
+import msgpack
 import numpy as np
+import zmq
 
-from drivers import Option, check_bool, check_float, check_optional_path, check_params, check_vec2
+from drivers import (
+    Option,
+    check_bool,
+    check_choice,
+    check_float,
+    check_optional_path,
+    check_params,
+    check_vec2,
+)
 from rt_core.actuation import pack_actuation, torque_to_current_k
+from rt_core.interaction import INTERACTION_PRESETS
 from rt_core.params import ItbotParams, load_params
 from rt_core.plant import (
     EFFORT_CURRENT,
@@ -55,7 +66,7 @@ from rt_core.plant import (
     new_sensors,
 )
 
-DEFAULT_ENDPOINT = "tcp://127.0.0.1:5557"  # same default as fpga_sim.process (not imported: no numba here)
+DEFAULT_ENDPOINT = "tcp://127.0.0.1:5557"  # as fpga_sim.process; the RT side never imports fpga_sim
 
 # {"seq": uint64, "i_ref": [float64, float64]} in msgpack, written in place every cycle.
 _REQUEST = struct.Struct(">5sBQ6sBBdBd")
@@ -83,6 +94,8 @@ class FpgaProcessPlant(Plant):
         "spawn": Option(False, "start `itbot fpga` as a child process and stop it on close", check_bool),
         "config": Option(None, "TOML parameter file for the spawned process (spawn=true only)",
                          check_optional_path),
+        "interaction": Option("none", "patient hand model preset of the spawned process (spawn=true only)",
+                              check_choice(tuple(INTERACTION_PRESETS))),
         "params": Option(None, "ItbotParams or TOML file for the torque -> current conversion on the RT "
                          "side; None: the spawned process's config, else the defaults", check_params),
         "q0": Option(None, "reset the plant to these joint angles (rad) on open; None continues the "
@@ -92,19 +105,19 @@ class FpgaProcessPlant(Plant):
     }
 
     def __init__(self, endpoint: str | None = None, budget_s: float = 0.5e-3, spawn: bool = False,
-                 config: str | None = None, params: ItbotParams | None = None,
+                 config: str | None = None, interaction: str = "none", params: ItbotParams | None = None,
                  q0: tuple[float, float] | None = None, open_timeout_s: float = 120.0) -> None:
         super().__init__()
-        if config is not None and not spawn:
-            raise PlantError("fpga plant: option config applies to a spawned process only (spawn=true); "
-                             "otherwise pass --config to `itbot fpga`")
+        if (config is not None or interaction != "none") and not spawn:
+            raise PlantError("fpga plant: options config and interaction apply to a spawned process only "
+                             "(spawn=true); otherwise pass --config / --interaction to `itbot fpga`")
         if params is None:
             params = load_params(config)
         self._A = pack_actuation(params)
         self._tmpdir: str | None = None
         self.endpoint = endpoint or ("" if spawn else DEFAULT_ENDPOINT)  # spawn: private socket at open()
         self.budget_ns = int(round(budget_s * 1e9))
-        self._spawn, self._config, self._q0 = spawn, config, q0
+        self._spawn, self._config, self._interaction, self._q0 = spawn, config, interaction, q0
         self._open_timeout = open_timeout_s
         self.process: subprocess.Popen | None = None
         self.info: dict[str, Any] = {}
@@ -120,8 +133,6 @@ class FpgaProcessPlant(Plant):
     # ---------------------------------------------------------------- open / close
 
     def _open(self) -> None:
-        import zmq
-
         torque_to_current_k(self._A, 0.0, 0.0)  # load the compiled conversion before the first cycle
         try:
             if self._spawn:
@@ -151,19 +162,18 @@ class FpgaProcessPlant(Plant):
         if not self.endpoint:
             self._tmpdir = tempfile.mkdtemp(prefix="itbot-fpga-")
             self.endpoint = f"ipc://{self._tmpdir}/fpga.sock"
-        cmd = [sys.executable, "-m", "itbot", "fpga", "--endpoint", self.endpoint]
+        cmd = [sys.executable, "-m", "itbot", "fpga", "--endpoint", self.endpoint,
+               "--parent-pid", str(os.getpid())]
         if self._config:
             cmd += ["--config", self._config]
-        self.process = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent)
-        # A child that outlives a crashed RT process is stopped by PR_SET_PDEATHSIG; on a normal
-        # exit without close() this finalizer stops it.
+        cmd += ["--interaction", self._interaction]
+        self.process = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+        # No orphans: close() stops the child; so does this finalizer at interpreter exit without
+        # close(); if the RT process is killed, the child sees its parent gone (--parent-pid) and exits.
         self._finalizer = weakref.finalize(self, _stop_process, self.process)
 
     def _handshake(self, request: dict[str, Any]) -> dict[str, Any]:
         """Send `request` until the process answers it (it may still be starting or compiling)."""
-        import msgpack
-        import zmq
-
         sock = self._sock
         deadline = time.monotonic() + self._open_timeout
         while True:
@@ -210,8 +220,6 @@ class FpgaProcessPlant(Plant):
     def exchange(self, tau: np.ndarray, sensors: np.ndarray) -> None:
         if self._sock is None:
             self._require_open()
-        import zmq
-
         c = self._counters
         c["exchanges"] += 1
         self._seq += 1
@@ -242,8 +250,6 @@ class FpgaProcessPlant(Plant):
 
     def _accept(self, raw: bytes, seq: int, sensors: np.ndarray) -> bool:
         """Decode one reply; fill `sensors` and return True if it answers request `seq`."""
-        import msgpack
-
         c = self._counters
         try:
             r = msgpack.unpackb(raw, raw=False)
@@ -277,12 +283,6 @@ class FpgaProcessPlant(Plant):
     def stats(self) -> dict[str, float]:
         """Exchanges, fresh samples, timeouts, refused sends, stale/bad/rejected replies."""
         return dict(self._counters)
-
-
-def _die_with_parent() -> None:
-    """In the child before exec: get SIGTERM when the parent thread dies (Linux)."""
-    with contextlib.suppress(Exception):
-        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def _stop_process(proc: subprocess.Popen) -> None:

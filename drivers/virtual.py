@@ -13,15 +13,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from drivers import Option, check_params, check_vec2
+from drivers import Option, check_choice, check_params, check_vec2
 from fpga_sim.drive import M_COUNT1, M_DQ1, M_FX, M_I1, M_Q1, M_T
-from fpga_sim.process import Emulation
+from fpga_sim.process import INTERACTIONS, MAX_CURRENT_REQUEST, Emulation
 from rt_core.actuation import pack_actuation, torque_to_current_k
 from rt_core.params import DEFAULT_PARAMS, ItbotParams
 from rt_core.plant import (
     EFFORT_CURRENT,
     FAULT_DRIVE,
     FAULT_NONE,
+    FAULT_REJECTED,
     SENS_COUNT1,
     SENS_EFFORT1,
     SENS_EFFORT_KIND,
@@ -43,14 +44,6 @@ from rt_core.plant import (
 SENSOR_FAULTS = ("none", "freeze", "nan", "jump", "stale", "drive_fault")
 
 
-def _check_interaction(value: Any) -> str:
-    from fpga_sim.process import INTERACTIONS
-
-    if value not in INTERACTIONS:
-        raise ValueError(f"expected one of {', '.join(INTERACTIONS)}")
-    return value
-
-
 def _check_seed(value: Any) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise TypeError("expected a non-negative integer")
@@ -65,7 +58,7 @@ class VirtualPlant(Plant):
         "params": Option(None, "ItbotParams, TOML file of overrides, or None for the defaults", check_params),
         "q0": Option((0.0, 0.0), "initial joint angles (rad)", check_vec2),
         "dq0": Option((0.0, 0.0), "initial joint velocities (rad/s)", check_vec2),
-        "interaction": Option("none", "patient force model preset at the handle", _check_interaction),
+        "interaction": Option("none", "patient force model preset at the handle", check_choice(INTERACTIONS)),
         "seed": Option(0, "seed of the measured-current noise (if the params enable noise)", _check_seed),
     }
 
@@ -154,7 +147,12 @@ class VirtualPlant(Plant):
         if self._drive_fault:
             em.i_ref[0] = em.i_ref[1] = 0.0
         else:
-            em.i_ref[0], em.i_ref[1] = torque_to_current_k(self._A, tau[0], tau[1])
+            i1, i2 = torque_to_current_k(self._A, tau[0], tau[1])
+            if not (abs(i1) <= MAX_CURRENT_REQUEST and abs(i2) <= MAX_CURRENT_REQUEST):  # NaN too
+                sensors[SENS_FRESH] = 0.0  # refused like the FPGA process does: state unchanged
+                sensors[SENS_FAULT] = FAULT_REJECTED
+                return
+            em.i_ref[0], em.i_ref[1] = i1, i2
         em.step()
         if self._stale:
             sensors[SENS_FRESH] = 0.0

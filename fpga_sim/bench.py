@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from fpga_sim.drive import D_NSUB, M_DQ1, M_Q1, M_SIZE, new_state, pack_drive
+from fpga_sim.drive import D_NSUB, M_DQ1, M_Q1, M_SIZE, X_NSTEP, new_state, pack_drive
 from fpga_sim.kernel import ideal_step_period, step_period
 from rt_core.actuation import pack_actuation, torque_to_current_k
 from rt_core.jit import njit
@@ -22,13 +22,15 @@ from rt_core.model import pack_model
 
 @njit
 def _closed_loop(D: np.ndarray, P: np.ndarray, A: np.ndarray, X: np.ndarray, periods: int,
-                 ideal: bool) -> float:
+                 ideal: bool, push: float) -> float:
     """PD tracking of q_ref = (0.5 sin t, 0.8 cos t) on the true state (a cost stand-in for the
-    RT controller, which uses the counts); returns the final joint-1 error (keeps the loop live)."""
+    RT controller, which uses the counts), the handle pushed with `push` N along x; returns the
+    final joint-1 error (keeps the loop live)."""
     i_ref = np.zeros(2)
     tau = np.zeros(2)
     tau_dist = np.zeros((int(D[D_NSUB]), 2))
     f_ext = np.zeros(2)
+    f_ext[0] = push
     meas = np.zeros(M_SIZE)
     meas[M_Q1] = X[0]
     meas[M_Q1 + 1] = X[1]
@@ -48,20 +50,25 @@ def _closed_loop(D: np.ndarray, P: np.ndarray, A: np.ndarray, X: np.ndarray, per
 
 
 def measure(periods: int = 200_000, repeats: int = 5) -> dict[str, float]:
-    """Best-of-`repeats` nanoseconds per period for both fidelities and one Python-side call."""
+    """Best-of-`repeats` nanoseconds per period for both fidelities, with and without a push on
+    the handle (J^T f costs four more trig calls per evaluation), and one Python-side call."""
     D = pack_drive()
     P = pack_model(include_rotor=True)
     A = pack_actuation()
     nsub = int(D[D_NSUB])
     out = {}
-    for name, ideal in (("full", False), ("ideal", True)):
-        _closed_loop(D, P, A, new_state(q0=(0.0, 0.8)), 10, ideal)  # compile / load the cache
+    for name, ideal, push in (("full", False, 0.0), ("full_pushed", False, 5.0),
+                              ("ideal", True, 0.0), ("ideal_pushed", True, 5.0)):
+        _closed_loop(D, P, A, new_state(q0=(0.0, 0.8)), 10, ideal, push)  # compile / load the cache
         best = math.inf
         for _ in range(repeats):
             X = new_state(q0=(0.0, 0.8))
             t0 = time.perf_counter()
-            _closed_loop(D, P, A, X, periods, ideal)
+            _closed_loop(D, P, A, X, periods, ideal, push)
             best = min(best, (time.perf_counter() - t0) / periods)
+            if X[X_NSTEP] != periods * nsub:
+                # Numba's cache does not notice edits to called functions in other files.
+                raise RuntimeError("stale Numba cache: delete fpga_sim/__pycache__ and rerun")
         out[f"{name}_ns_per_period"] = best * 1e9
         out[f"{name}_ns_per_substep"] = best * 1e9 / nsub
     X = new_state(q0=(0.0, 0.8))
@@ -81,11 +88,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed runs; the best is reported")
     args = parser.parse_args()
     r = measure(args.periods, args.repeats)
-    for fidelity in ("full", "ideal"):
-        per = r[f"{fidelity}_ns_per_period"]
-        print(f"{fidelity:5s}: {per:8.1f} ns/period  {r[f'{fidelity}_ns_per_substep']:6.1f} ns/substep  "
-              f"{1e6 / per:7.0f}x real time (plant alone)")
-    print(f"full : {r['full_us_per_python_call']:.2f} us per step_period call from Python")
+    for case in ("full", "full_pushed", "ideal", "ideal_pushed"):
+        per = r[f"{case}_ns_per_period"]
+        print(f"{case:12s}: {per:7.0f} ns/period  {r[f'{case}_ns_per_substep']:5.1f} ns/substep  "
+              f"{1e6 / per:6.0f}x real time (plant alone)")
+    print(f"full        : {r['full_us_per_python_call']:.2f} us per step_period call from Python")
 
 
 if __name__ == "__main__":

@@ -1,10 +1,10 @@
 """Packed constants, state and measurement layouts of the FPGA tier (the "model" and "data" halves).
 
 `pack_drive` turns the actuator parameters into the flat vector D the kernels read, with every
-derived quantity (discretised electrics, PI gains, limits in substeps) computed once here rather
-than per substep. `new_state` makes the mutable vector X. The `D_*`, `X_*` and `M_*` indices are
-compile-time constants in `fpga_sim.kernel`. Per-joint entries come in pairs: joint 2 sits at the
-joint-1 index + 1, so kernels address them as `D[D_KP1 + k]`.
+derived quantity (discretised electrics, exact discrete PI gains, the I^2 t budget) computed once
+here rather than per substep. `new_state` makes the mutable vector X. The `D_*`, `X_*` and `M_*`
+indices are compile-time constants in `fpga_sim.kernel`. Per-joint entries come in pairs: joint 2
+sits at the joint-1 index + 1, so kernels address them as `D[D_KP1 + k]`.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ hall count per ms) and large enough that its slope Fc / v_eps stays far inside t
 stability limit 2 M / fpga_dt (30 N m s/rad against > 4000)."""
 
 # ---- D: drive constants. Per joint (joint 1 at the index, joint 2 at index + 1):
-D_KP1 = 0  # PI proportional gain (V/A): v = KP e + s, s += KI h e; see _pi_gains
+D_KP1 = 0  # PI proportional gain (V/A): u = KP e + s, s += KI h e (+ anti-windup); see _pi_gains
 D_KP2 = 1
 D_KI1 = 2  # PI integral gain (V/(A s))
 D_KI2 = 3
@@ -43,24 +43,25 @@ D_ETA1 = 16  # constant gear efficiency: joint torque = DIR eta N kt i whichever
 D_ETA2 = 17
 D_ICONT1 = 18  # continuous current limit (A)
 D_ICONT2 = 19
-D_IPEAK1 = 20  # peak current limit (A), available for peak_time then folded back to continuous
+D_IPEAK1 = 20  # peak current limit (A), available until the I^2 t budget is spent
 D_IPEAK2 = 21
-D_BV1 = 22  # viscous friction, joint side (N m s/rad)
-D_BV2 = 23
-D_FC1 = 24  # Coulomb friction level, joint side (N m)
-D_FC2 = 25
-D_DIR1 = 26  # wiring direction +1 / -1: motor angle = DIR N q, joint torque = DIR eta N kt i
-D_DIR2 = 27
-D_RES1 = 28  # joint angle per hall count, 2 pi / (6 pole_pairs N) (rad)
-D_RES2 = 29
+D_I2T1 = 22  # I^2 t budget (IPEAK^2 - ICONT^2) peak_time (A^2 s): peak_time at the peak from cold
+D_I2T2 = 23
+D_BV1 = 24  # viscous friction, joint side (N m s/rad)
+D_BV2 = 25
+D_FC1 = 26  # Coulomb friction level, joint side (N m)
+D_FC2 = 27
+D_DIR1 = 28  # wiring direction +1 / -1: motor angle = DIR N q, joint torque = DIR eta N kt i
+D_DIR2 = 29
+D_RES1 = 30  # joint angle per hall count, 2 pi / (6 pole_pairs N) (rad)
+D_RES2 = 31
 # ---- shared:
-D_VBUS = 30  # bus voltage; the applied voltage is clipped to +-VBUS (V)
-D_TPEAK = 31  # peak-current time budget, in substeps (whole number)
-D_VEPS = 32  # Coulomb regularisation speed FRICTION_V_EPS (rad/s)
-D_NOISE = 33  # std of the measured-current noise (A); 0 = exact samples
-D_DT = 34  # FPGA substep fpga_dt (s)
-D_NSUB = 35  # substeps per RT period (whole number)
-D_SIZE = 36
+D_VBUS = 32  # bus voltage; the applied voltage is clipped to +-VBUS (V)
+D_VEPS = 33  # Coulomb regularisation speed FRICTION_V_EPS (rad/s)
+D_NOISE = 34  # std of the measured-current noise (A); 0 = exact samples
+D_DT = 35  # FPGA substep fpga_dt (s)
+D_NSUB = 36  # substeps per RT period (whole number)
+D_SIZE = 37
 
 # ---- X: mutable state (float64). Per joint as above:
 X_Q1 = 0  # joint angles (rad), controller coordinates
@@ -69,15 +70,13 @@ X_DQ1 = 2  # joint velocities (rad/s)
 X_DQ2 = 3
 X_I1 = 4  # motor currents (A, motor sign)
 X_I2 = 5
-X_S1 = 6  # PI integrator (V), bounded by +-VBUS (anti-windup)
+X_S1 = 6  # PI integrator (V), bounded by +-VBUS
 X_S2 = 7
-X_PK1 = 8  # peak-current timer: substeps spent above the continuous limit, net of recovery
-X_PK2 = 9
-X_FOLD1 = 10  # 1.0 while the limit is folded back to continuous, else 0.0
-X_FOLD2 = 11
-X_NSTEP = 12  # substeps done since new_state (whole number; virtual time = NSTEP * DT exactly)
-X_DT = 13  # fpga_dt (s), kept in the state for ideal_step_period, which receives no D
-X_SIZE = 14
+X_I2T1 = 8  # I^2 t used, integral of (i_sp^2 - ICONT^2) dt kept >= 0 (A^2 s); folded back at D_I2T
+X_I2T2 = 9
+X_NSTEP = 10  # substeps done since new_state (whole number; virtual time = NSTEP * DT exactly)
+X_DT = 11  # fpga_dt (s), kept in the state for ideal_step_period, which receives no D
+X_SIZE = 12
 
 # ---- M: measurement written at the end of each period.
 M_COUNT1 = 0  # hall counts, floor(DIR q / RES) since homing at q = 0 (whole numbers)
@@ -92,7 +91,7 @@ M_VSAT1 = 8  # 1.0 if the voltage saturated at +-VBUS in any substep of the peri
 M_VSAT2 = 9
 M_ISAT1 = 10  # 1.0 if the current setpoint was clamped (peak or folded-back limit) in the period
 M_ISAT2 = 11
-M_FOLD1 = 12  # 1.0 if the current limit is folded back to continuous at the end of the period
+M_FOLD1 = 12  # 1.0 if the current limit is folded back to continuous (I^2 t budget spent)
 M_FOLD2 = 13
 M_Q1 = 14  # true joint angles (rad): logging and metrics only, never feedback
 M_Q2 = 15
@@ -133,12 +132,12 @@ def pack_drive(params: ItbotParams | None = None) -> np.ndarray:
         D[D_ETA1 + k] = j.gear_efficiency
         D[D_ICONT1 + k] = j.current_limit_cont
         D[D_IPEAK1 + k] = j.current_limit_peak
+        D[D_I2T1 + k] = (j.current_limit_peak**2 - j.current_limit_cont**2) * amp.peak_time
         D[D_BV1 + k] = j.viscous_friction
         D[D_FC1 + k] = j.coulomb_friction
         D[D_DIR1 + k] = j.direction
         D[D_RES1 + k] = j.rad_per_count
     D[D_VBUS] = amp.bus_voltage
-    D[D_TPEAK] = round(amp.peak_time / h)
     D[D_VEPS] = FRICTION_V_EPS
     D[D_NOISE] = amp.current_noise
     D[D_DT] = h
@@ -148,7 +147,7 @@ def pack_drive(params: ItbotParams | None = None) -> np.ndarray:
 
 def new_state(params: ItbotParams | None = None, q0: Sequence[float] = (0.0, 0.0),
               dq0: Sequence[float] = (0.0, 0.0)) -> np.ndarray:
-    """A fresh state X: at (q0, dq0), currents and integrators zero, full peak-current budget."""
+    """A fresh state X: at (q0, dq0), currents and integrators zero, I^2 t budget unused (cold)."""
     p = params or DEFAULT_PARAMS
     q = np.asarray(q0, dtype=float)
     dq = np.asarray(dq0, dtype=float)
@@ -166,3 +165,7 @@ def new_state(params: ItbotParams | None = None, q0: Sequence[float] = (0.0, 0.0
 def new_measurement() -> np.ndarray:
     """A zeroed measurement vector `meas` of length M_SIZE."""
     return np.zeros(M_SIZE)
+
+
+__all__ = [name for name in tuple(globals()) if name[:2] in ("D_", "X_", "M_")] + [
+    "FRICTION_V_EPS", "new_measurement", "new_state", "pack_drive"]

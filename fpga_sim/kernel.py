@@ -19,6 +19,7 @@ from fpga_sim.drive import (
     D_DT,
     D_ETA1,
     D_FC1,
+    D_I2T1,
     D_ICONT1,
     D_INVR1,
     D_IPEAK1,
@@ -30,7 +31,6 @@ from fpga_sim.drive import (
     D_NOISE,
     D_NSUB,
     D_RES1,
-    D_TPEAK,
     D_VBUS,
     D_VEPS,
     M_COUNT1,
@@ -48,10 +48,9 @@ from fpga_sim.drive import (
     X_DQ1,
     X_DQ2,
     X_DT,
-    X_FOLD1,
     X_I1,
+    X_I2T1,
     X_NSTEP,
-    X_PK1,
     X_Q1,
     X_Q2,
     X_S1,
@@ -67,38 +66,30 @@ def seed_noise(seed: int) -> None:
 
 
 @njit
-def _amplifier_k(D: np.ndarray, X: np.ndarray, k: int, i_ref: float, i_noise: float, kpt: float, kih: float,
-                 back_emf: float, vbus: float, tpeak: float) -> tuple[float, float, bool, bool]:
-    """One substep of joint k's current loop and R-L electrics; updates X in place.
+def _amplifier_k(D: np.ndarray, X: np.ndarray, k: int, i_ref: float, i_noise: float, kp: float, kih: float,
+                 kbc: float, back_emf: float, vbus: float, h: float) -> tuple[float, float, bool, bool]:
+    """One substep of joint k's current limit, PI, voltage saturation and R-L electrics (X in place).
 
     Returns (mean motor current over the substep, applied voltage, setpoint clamped, voltage
     saturated). The mean, not the end value, is what makes the torque impulse exact under ZOH.
     """
     icont = D[D_ICONT1 + k]
-    fold = X[X_FOLD1 + k] != 0.0
-    lim = icont if fold else D[D_IPEAK1 + k]
+    # I^2 t fold-back: the peak is allowed while the heating integral is below its budget; at the
+    # continuous limit the integral stands still, so a folded drive stays folded under a persisting
+    # demand and is released as soon as the demand drops below continuous (no chatter either way).
+    used = X[X_I2T1 + k]
+    lim = icont if used >= D[D_I2T1 + k] else D[D_IPEAK1 + k]
     i_sp = min(max(i_ref, -lim), lim)
-    # Peak-current timer: +1 per substep above the continuous limit, -1 per substep at or below it;
-    # fold back once the budget is spent, release only when it has fully recovered (no chatter).
-    pk = X[X_PK1 + k]
-    if abs(i_sp) > icont:
-        pk += 1.0
-        if pk >= tpeak:
-            X[X_FOLD1 + k] = 1.0
-    elif pk > 0.0:
-        pk -= 1.0
-        if pk == 0.0:
-            X[X_FOLD1 + k] = 0.0
-    X[X_PK1 + k] = pk
+    X[X_I2T1 + k] = max(used + (i_sp * i_sp - icont * icont) * h, 0.0)
     i = X[X_I1 + k]
-    # PI on the sampled error; conditional integration (anti-windup): the integrator holds while the
-    # output is saturated in the direction the error pushes, and never leaves +-VBUS.
+    # PI on the sampled current. Anti-windup by back-calculation with tracking time Ti = Kp / Ki
+    # (gain kbc = Ki h / Kp) plus a +-VBUS bound on the integrator: it recovers from saturation
+    # 2-3x faster than conditional integration, which leaves the integrator uncharged.
     e = i_sp - (i + i_noise)
     s = X[X_S1 + k]
-    u = kpt * e + s
+    u = kp * e + s
     v = min(max(u, -vbus), vbus)
-    if not ((u > vbus and e > 0.0) or (u < -vbus and e < 0.0)):
-        X[X_S1 + k] = min(max(s + kih * e, -vbus), vbus)
+    X[X_S1 + k] = min(max(s + kih * e + kbc * (v - u), -vbus), vbus)
     # L di/dt = v - R i - ke omega, exact for v and omega held over the substep.
     i_inf = (v - back_emf) * D[D_INVR1 + k]
     X[X_I1 + k] = i_inf + (i - i_inf) * D[D_AD1 + k]
@@ -106,17 +97,40 @@ def _amplifier_k(D: np.ndarray, X: np.ndarray, k: int, i_ref: float, i_noise: fl
 
 
 @njit
+def sense(D: np.ndarray, X: np.ndarray, meas: np.ndarray) -> None:
+    """Write the measurement of the present state without advancing: hall counts, currents,
+    fold-back flags, true state and time; no voltage, saturation or handle force (zeros). Gives the
+    RT side a valid first sample before the first period."""
+    if meas.shape[0] != M_SIZE:
+        raise ValueError("meas must be (M_SIZE,)")
+    noise = D[D_NOISE]
+    for k in range(2):
+        meas[M_COUNT1 + k] = math.floor(D[D_DIR1 + k] * X[X_Q1 + k] / D[D_RES1 + k])
+        i = X[X_I1 + k]
+        meas[M_I1 + k] = i + noise * np.random.standard_normal() if noise > 0.0 else i
+        meas[M_FOLD1 + k] = X[X_I2T1 + k] >= D[D_I2T1 + k]
+        meas[M_V1 + k] = 0.0
+        meas[M_VSAT1 + k] = 0.0
+        meas[M_ISAT1 + k] = 0.0
+        meas[M_Q1 + k] = X[X_Q1 + k]
+        meas[M_DQ1 + k] = X[X_DQ1 + k]
+    meas[M_FX] = 0.0
+    meas[M_FY] = 0.0
+    meas[M_T] = X[X_NSTEP] * D[D_DT]
+
+
+@njit
 def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, tau_dist: np.ndarray,
                 f_ext: np.ndarray, meas: np.ndarray) -> None:
     """Advance the full emulation one RT period: per substep current loop, electrics, gearbox,
-    friction and rigid body (semi-implicit Euler); then write hall counts and sensors to meas."""
+    friction and rigid body (semi-implicit Euler); then `sense` plus the period's voltages,
+    saturation flags and handle force."""
     nsub = int(D[D_NSUB])
     if tau_dist.shape[0] != nsub or tau_dist.shape[1] != 2 or meas.shape[0] != M_SIZE:
         raise ValueError("tau_dist must be (substeps, 2) and meas (M_SIZE,)")
     h = D[D_DT]
     vbus = D[D_VBUS]
     noise = D[D_NOISE]
-    tpeak = D[D_TPEAK]
     veps2 = D[D_VEPS] * D[D_VEPS]
     fx = f_ext[0]
     fy = f_ext[1]
@@ -124,10 +138,12 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     ir1 = i_ref[0]
     ir2 = i_ref[1]
     # Per-joint constants folded once per period.
-    kpt1 = D[D_KP1]
-    kpt2 = D[D_KP1 + 1]
+    kp1 = D[D_KP1]
+    kp2 = D[D_KP1 + 1]
     kih1 = D[D_KI1] * h
     kih2 = D[D_KI1 + 1] * h
+    kbc1 = kih1 / kp1
+    kbc2 = kih2 / kp2
     emf1 = D[D_KE1] * D[D_N1] * D[D_DIR1]  # back-EMF volts per joint rad/s
     emf2 = D[D_KE1 + 1] * D[D_N1 + 1] * D[D_DIR1 + 1]
     tpa1 = D[D_DIR1] * D[D_ETA1] * D[D_N1] * D[D_KT1]  # joint N m per motor ampere
@@ -146,8 +162,8 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
         # Drawn here, not inside _amplifier_k: an RNG call there keeps it from inlining (3x slower).
         z1 = noise * np.random.standard_normal() if noise > 0.0 else 0.0
         z2 = noise * np.random.standard_normal() if noise > 0.0 else 0.0
-        im1, v1, c1, s1 = _amplifier_k(D, X, 0, ir1, z1, kpt1, kih1, emf1 * dq1, vbus, tpeak)
-        im2, v2, c2, s2 = _amplifier_k(D, X, 1, ir2, z2, kpt2, kih2, emf2 * dq2, vbus, tpeak)
+        im1, v1, c1, s1 = _amplifier_k(D, X, 0, ir1, z1, kp1, kih1, kbc1, emf1 * dq1, vbus, h)
+        im2, v2, c2, s2 = _amplifier_k(D, X, 1, ir2, z2, kp2, kih2, kbc2, emf2 * dq2, vbus, h)
         isat1 |= c1
         isat2 |= c2
         vsat1 |= s1
@@ -168,12 +184,7 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     X[X_DQ1] = dq1
     X[X_DQ2] = dq2
     X[X_NSTEP] += nsub
-    meas[M_COUNT1] = math.floor(D[D_DIR1] * q1 / D[D_RES1])
-    meas[M_COUNT1 + 1] = math.floor(D[D_DIR1 + 1] * q2 / D[D_RES1 + 1])
-    for k in range(2):
-        i = X[X_I1 + k]
-        meas[M_I1 + k] = i + noise * np.random.standard_normal() if noise > 0.0 else i
-        meas[M_FOLD1 + k] = X[X_FOLD1 + k]
+    sense(D, X, meas)
     meas[M_V1] = v1
     meas[M_V1 + 1] = v2
     meas[M_VSAT1] = vsat1
@@ -182,11 +193,6 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     meas[M_ISAT1 + 1] = isat2
     meas[M_FX] = fx
     meas[M_FY] = fy
-    meas[M_Q1] = q1
-    meas[M_Q1 + 1] = q2
-    meas[M_DQ1] = dq1
-    meas[M_DQ1 + 1] = dq2
-    meas[M_T] = X[X_NSTEP] * h
 
 
 @njit
@@ -219,18 +225,17 @@ def ideal_step_period(P: np.ndarray, X: np.ndarray, tau: np.ndarray, tau_dist: n
     for n in range(nsub):
         t1 = tau[0] + tau_dist[n, 0]
         t2 = tau[1] + tau_dist[n, 1]
+        # Stage velocities v* and accelerations a*, b*, c*, d* of the classical RK4 tableau.
         a1, a2 = _ideal_accel_k(P, q1, q2, dq1, dq2, t1, t2, fx, fy, pushed)
-        b1, b2 = _ideal_accel_k(P, q1 + 0.5 * h * dq1, q2 + 0.5 * h * dq2,
-                                dq1 + 0.5 * h * a1, dq2 + 0.5 * h * a2, t1, t2, fx, fy, pushed)
         vb1 = dq1 + 0.5 * h * a1
         vb2 = dq2 + 0.5 * h * a2
-        c1, c2 = _ideal_accel_k(P, q1 + 0.5 * h * vb1, q2 + 0.5 * h * vb2,
-                                dq1 + 0.5 * h * b1, dq2 + 0.5 * h * b2, t1, t2, fx, fy, pushed)
+        b1, b2 = _ideal_accel_k(P, q1 + 0.5 * h * dq1, q2 + 0.5 * h * dq2, vb1, vb2, t1, t2, fx, fy, pushed)
         vc1 = dq1 + 0.5 * h * b1
         vc2 = dq2 + 0.5 * h * b2
-        d1, d2 = _ideal_accel_k(P, q1 + h * vc1, q2 + h * vc2, dq1 + h * c1, dq2 + h * c2, t1, t2, fx, fy, pushed)
+        c1, c2 = _ideal_accel_k(P, q1 + 0.5 * h * vb1, q2 + 0.5 * h * vb2, vc1, vc2, t1, t2, fx, fy, pushed)
         vd1 = dq1 + h * c1
         vd2 = dq2 + h * c2
+        d1, d2 = _ideal_accel_k(P, q1 + h * vc1, q2 + h * vc2, vd1, vd2, t1, t2, fx, fy, pushed)
         q1 += h / 6.0 * (dq1 + 2.0 * vb1 + 2.0 * vc1 + vd1)
         q2 += h / 6.0 * (dq2 + 2.0 * vb2 + 2.0 * vc2 + vd2)
         dq1 += h / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)

@@ -20,7 +20,9 @@ superseded ones are dropped unanswered (the client has already given up on them)
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -37,24 +39,29 @@ from fpga_sim.drive import (
     M_I1,
     M_Q1,
     M_T,
+    X_DQ1,
+    X_DT,
+    X_NSTEP,
     X_Q1,
     new_measurement,
     new_state,
     pack_drive,
 )
 from fpga_sim.kernel import seed_noise, step_period
+from rt_core.interaction import INTERACTION_PRESETS, interaction_force_k, interaction_preset, pack_interaction
 from rt_core.model import fk_k, jacobian_k, pack_model
 from rt_core.params import DEFAULT_PARAMS, ItbotParams
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5557"
 MAX_MESSAGE_BYTES = 1024  # a valid request is under 100 bytes
 MAX_CURRENT_REQUEST = 1000.0  # A; anything larger is garbage, not a setpoint (the loop clamps far lower)
-INTERACTIONS = ("none",)
+INTERACTIONS = tuple(INTERACTION_PRESETS)  # patient hand models (rt_core.interaction); "none" = no force
 
 
 class Emulation:
     """Drive constants, plant state and measurement of one iTbot, all allocated here; `step()` only
-    writes into them. `i_ref` and `tau_dist` are the inputs of the next period."""
+    writes into them. `i_ref` and `tau_dist` are the inputs of the next period; the handle force
+    `f_ext` comes from the interaction preset, evaluated at the start of each period and held."""
 
     def __init__(self, params: ItbotParams | None = None, q0: Sequence[float] = (0.0, 0.0),
                  dq0: Sequence[float] = (0.0, 0.0), interaction: str = "none", seed: int = 0) -> None:
@@ -62,6 +69,7 @@ class Emulation:
         if interaction not in INTERACTIONS:
             raise ValueError(f"unknown interaction {interaction!r}; valid: {', '.join(INTERACTIONS)}")
         self.interaction = interaction
+        self.I = None if interaction == "none" else pack_interaction(interaction_preset(interaction))
         self.D = pack_drive(self.params)
         self.P = pack_model(self.params, include_rotor=True)
         self.X = new_state(self.params, q0, dq0)
@@ -80,6 +88,7 @@ class Emulation:
         """Restart at (q0, dq0) at virtual time 0, currents zero; fills meas without advancing."""
         self.X[:] = new_state(self.params, q0, dq0)
         self.i_ref[:] = 0.0
+        self.f_ext[:] = 0.0
         m = self.meas
         m[:] = 0.0
         m[M_Q1:M_Q1 + 2] = self.X[X_Q1:X_Q1 + 2]
@@ -89,11 +98,16 @@ class Emulation:
 
     def step(self) -> None:
         """Advance one RT period with the current inputs; the sample is in `meas`."""
+        if self.I is not None:
+            x, y, vx, vy = self.handle_xy()
+            self.f_ext[0], self.f_ext[1] = interaction_force_k(self.I, self.X[X_NSTEP] * self.X[X_DT],
+                                                               x, y, vx, vy)
         step_period(self.D, self.P, self.X, self.i_ref, self.tau_dist, self.f_ext, self.meas)
 
     def handle_xy(self) -> tuple[float, float, float, float]:
         """True handle position and velocity (x, y, vx, vy), for the interaction model."""
-        q1, q2, dq1, dq2 = self.X[0], self.X[1], self.X[2], self.X[3]
+        X = self.X
+        q1, q2, dq1, dq2 = X[X_Q1], X[X_Q1 + 1], X[X_DQ1], X[X_DQ1 + 1]
         x, y = fk_k(self.P, q1, q2)
         j11, j12, j21, j22 = jacobian_k(self.P, q1, q2)
         return x, y, j11 * dq1 + j12 * dq2, j21 * dq1 + j22 * dq2
@@ -193,9 +207,11 @@ def handle_request(em: Emulation, req: dict[str, Any]) -> dict[str, Any]:
 
 
 def serve(endpoint: str = DEFAULT_ENDPOINT, params: ItbotParams | None = None,
-          q0: Sequence[float] = (0.0, 0.0), interaction: str = "none", quiet: bool = False) -> int:
-    """Run the FPGA-sim process until SIGINT/SIGTERM; returns 0. Raises ValueError (bad
-    configuration) or OSError (endpoint cannot be bound) before serving."""
+          q0: Sequence[float] = (0.0, 0.0), interaction: str = "none", quiet: bool = False,
+          parent_pid: int | None = None) -> int:
+    """Run the FPGA-sim process until SIGINT/SIGTERM, or until process `parent_pid` is no longer its
+    parent (the RT process that spawned it died); returns 0. Raises ValueError (bad configuration)
+    or OSError (endpoint cannot be bound) before serving."""
     import msgpack
     import zmq
 
@@ -224,7 +240,7 @@ def serve(endpoint: str = DEFAULT_ENDPOINT, params: ItbotParams | None = None,
               flush=True)
     pack = msgpack.Packer().pack
     try:
-        while not stop:
+        while not stop and (parent_pid is None or os.getppid() == parent_pid):
             if not sock.poll(100):
                 continue
             batch = []
@@ -238,6 +254,9 @@ def serve(endpoint: str = DEFAULT_ENDPOINT, params: ItbotParams | None = None,
     finally:
         sock.close(linger=0)
         ctx.term()
+        if endpoint.startswith("ipc://"):  # this libzmq leaves the socket file behind
+            with contextlib.suppress(OSError):
+                os.unlink(endpoint[len("ipc://"):])
         for s, handler in old.items():
             signal.signal(s, handler)
     return 0

@@ -16,10 +16,15 @@ from itbot.sim import SimResult, simulate
 from rt_core import control, tasks
 from rt_core import trajectory as tr
 from rt_core.interaction import interaction_preset, pack_interaction
+from rt_core.model import inverse_kinematics
 from rt_core.params import DEFAULT_PARAMS, ItbotParams
 
-# Rest posture the physiotherapy scenarios start from (rad): forearm in front of the patient.
-TASK_START = (math.radians(-20.0), math.radians(110.0))
+
+def task_start(task: str, params: ItbotParams) -> np.ndarray:
+    """Where a physiotherapy scenario starts: the task's own first point, so no approach move."""
+    spec = tasks.TASKS[task].params
+    xy = (spec["x0"].default, spec["y0"].default)
+    return inverse_kinematics(xy, int(spec["elbow"].default), params)
 
 
 @dataclass(frozen=True)
@@ -64,7 +69,7 @@ def reference(scenario: Scenario, duration: float | None, params: ItbotParams) -
     """The scenario's trajectory; the paper's sinusoid deliberately leaves joint 1's range."""
     if scenario.paper:
         return tr.paper_sinusoid(duration or scenario.duration, params)
-    traj = tasks.build_task(scenario.task, {}, params, TASK_START)
+    traj = tasks.build_task(scenario.task, {}, params, task_start(scenario.task, params))
     if duration is not None and duration < traj.t[-1]:
         traj = traj.truncated(duration)
     return traj

@@ -109,7 +109,7 @@ def _closed_loop(full: bool, D: np.ndarray, P: np.ndarray, K: np.ndarray, X: np.
         else:
             q_meas[0], q_meas[1] = q1, q2
             dq_meas[0], dq_meas[1] = dq1, dq2
-        control.control_step(K, S, q_meas, dq_meas, ref[k], out)
+        control.control_step(K, S, q_meas, dq_meas, ref[k], True, out)
         x, y = fk_k(P, q1, q2)
         if with_force:
             j11, j12, j21, j22 = jacobian_k(P, q1, q2)

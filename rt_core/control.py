@@ -51,7 +51,13 @@ K_TAUMAX = K_KD + 2  # 2 entries: joint torque at the peak current limit (N m)
 K_DT = K_TAUMAX + 2  # RT period (s) the filter was discretised for
 K_MODEL = K_DT + 1  # P_SIZE entries: the controller's model, rt_core.model.pack_model
 K_ACT = K_MODEL + P_SIZE  # A_SIZE entries: rt_core.actuation.pack_actuation
-K_SIZE = K_ACT + A_SIZE
+K_FV = K_ACT + A_SIZE  # 2 entries: viscous friction the law compensates (N m s/rad), 0 if off
+K_FC = K_FV + 2  # 2 entries: Coulomb friction the law compensates (N m), 0 if off
+K_SIZE = K_FC + 2
+
+FRICTION_EPS = 0.01
+"""rad/s: the compensated Coulomb term is fc * v / sqrt(v^2 + eps^2) of the reference speed v, so it
+changes sign smoothly at a reversal instead of kicking the joint."""
 
 # S: mutable state. The filter's prior estimate and covariance come first (rt_core.dfk).
 S_P = dfk.S_P
@@ -99,6 +105,7 @@ class ControllerConfig:
     q: tuple[float, ...] = (1.0e-14, 1.0e-10, 1.0e-14, 1.0e-10, 1.0e-6, 10.0, 1.0e-6, 10.0)
     r: tuple[float, float] = (1.43e-7, 1.43e-7)
     include_rotor: bool = True
+    friction_comp: bool = True
 
     def __post_init__(self) -> None:
         for name, n in _VECTORS.items():
@@ -118,9 +125,10 @@ class ControllerConfig:
         """Raise ControllerConfigError naming the first bad field, its joint or state, and value."""
         if self.kind not in KINDS:
             raise ControllerConfigError(f"ControllerConfig.kind = {self.kind!r}: must be one of {KINDS}")
-        if not isinstance(self.include_rotor, bool):
-            raise ControllerConfigError(
-                f"ControllerConfig.include_rotor = {self.include_rotor!r}: must be True or False")
+        for flag in ("include_rotor", "friction_comp"):
+            if not isinstance(getattr(self, flag), bool):
+                raise ControllerConfigError(
+                    f"ControllerConfig.{flag} = {getattr(self, flag)!r}: must be True or False")
         for name, (upper, unit) in _LIMITS.items():
             for i, v in enumerate(getattr(self, name)):
                 label = f"joint {i + 1}" if len(getattr(self, name)) == 2 else STATE_NAMES[i]
@@ -195,7 +203,16 @@ def pack_controller(config: ControllerConfig, params: ItbotParams | None = None)
     K[K_DT] = p.timing.rt_dt
     K[K_MODEL:K_MODEL + P_SIZE] = pack_model(p, config.include_rotor)
     K[K_ACT:K_ACT + A_SIZE] = A
+    if config.friction_comp:
+        K[K_FV:K_FV + 2] = [j.viscous_friction for j in p.joints]
+        K[K_FC:K_FC + 2] = [j.coulomb_friction for j in p.joints]
     return K
+
+
+@njit
+def friction_ff_k(K: np.ndarray, j: int, v: float) -> float:
+    """The joint friction the law feeds forward at reference speed v (N m); see FRICTION_EPS."""
+    return K[K_FV + j] * v + K[K_FC + j] * v / math.sqrt(v * v + FRICTION_EPS * FRICTION_EPS)
 
 
 def new_controller_state(config: ControllerConfig, q0: ArrayLike, dq0: ArrayLike | None = None) -> np.ndarray:
@@ -222,11 +239,13 @@ def _limit(tau: float, lim: float) -> tuple[float, float]:
 
 @njit
 def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.ndarray, ref: np.ndarray,
-                 out: np.ndarray) -> None:
+                 torque_on: bool, out: np.ndarray) -> None:
     """One RT cycle: DFK correction with q_meas, FBC law, saturated torque, DFK prediction.
 
     q_meas: measured joint angles (rad). dq_meas: exact joint velocities, or NaN when only halls are
-    read. ref: [q1, dq1, ddq1, q2, dq2, ddq2]. Writes out (layout O_*); updates S in place.
+    read. ref: [q1, dq1, ddq1, q2, dq2, ddq2]. torque_on False (drives off, fault, e-stop): the
+    output torque is zero and the filter is told so, so its estimate stays right while the arm
+    falls or is moved by hand. Writes out (layout O_*); updates S in place.
     """
     out[O_INNOV] = measurement_update_k(K, S, 0, q_meas[0])
     out[O_INNOV + 1] = measurement_update_k(K, S, 1, q_meas[1])
@@ -252,10 +271,14 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     P = K[K_MODEL:K_MODEL + P_SIZE]
     m11, m12, m22 = mass_k(P, q2)
     b1, b2 = bias_k(P, q1, q2, dq1, dq2)
+    b1 += friction_ff_k(K, 0, ref[1])
+    b2 += friction_ff_k(K, 1, ref[4])
     raw1 = m11 * vt1 + m12 * vt2 + b1
     raw2 = m12 * vt1 + m22 * vt2 + b2
-    tau1, sat1 = _limit(raw1, K[K_TAUMAX])
-    tau2, sat2 = _limit(raw2, K[K_TAUMAX + 1])
+    tau1, sat1 = _limit(raw1, K[K_TAUMAX] if torque_on else 0.0)
+    tau2, sat2 = _limit(raw2, K[K_TAUMAX + 1] if torque_on else 0.0)
+    if not torque_on:
+        sat1 = sat2 = 0.0
     # the flat input the plant really receives (equals vt when nothing saturated)
     r1 = tau1 - b1
     r2 = tau2 - b2

@@ -18,8 +18,6 @@ import numpy as np
 
 from rt_core.jit import njit
 
-N_JOINT_STATES = 4  # per joint: th, dth, d, dd
-
 # K (constants): the per-joint ZOH model is the same for both joints (same sample time).
 K_AD = 0  # 4x4 row-major Ad of one joint's chain [th, dth, d, dd]
 K_BD = 16  # 4 entries of Bd (flat input vartheta into [th, dth, d, dd])

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from rt_core.jit import njit
-from rt_core.params import _p
+from rt_core.params import param_field
 
 # Layout of the packed interaction vector I.
 I_K = 0  # stiffness (N/m)
@@ -57,30 +57,33 @@ _ANY_SIGN = {"rest_x", "rest_y", "tremor_angle"}
 class InteractionConfig:
     """Parameters of the hand model; the defaults exert no force at all (preset "none")."""
 
-    stiffness: float = _p(0.0, "N/m", f"{_A}; postural hand stiffness is 1e2-1e3 N/m for small "
+    stiffness: float = param_field(0.0, "N/m", f"{_A}; postural hand stiffness is 1e2-1e3 N/m for small "
                           "perturbations (Mussa-Ivaldi, Hogan & Bizzi 1985); a relaxed, guided arm over "
                           "10-20 cm pulls back far less: presets 20-40 N/m")
-    damping: float = _p(0.0, "N*s/m", f"{_A}; order of reported hand viscosity, a few to ~20 N s/m "
+    damping: float = param_field(0.0, "N*s/m", f"{_A}; order of reported hand viscosity, a few to ~20 N s/m "
                         "(Tsuji et al. 1995): presets 2-4 N s/m for a relaxed arm")
-    rest_x: float = _p(0.15, "m", f"{_A}: the tasks' default start point")
-    rest_y: float = _p(0.25, "m", f"{_A}: the tasks' default start point")
-    tone_depth: float = _p(0.0, "-", f"{_A}: relative change of stiffness and damping over repetitions "
+    rest_x: float = param_field(0.15, "m", f"{_A}: the tasks' default start point")
+    rest_y: float = param_field(0.25, "m", f"{_A}: the tasks' default start point")
+    tone_depth: float = param_field(0.0, "-",
+                                    f"{_A}: relative change of stiffness and damping over repetitions "
                            "(spasticity, fatigue); 0 <= depth < 1")
-    tone_period: float = _p(12.0, "s", f"{_A}: period of the tone modulation")
-    burst_force_min: float = _p(0.0, "N", f"{_A}: voluntary pushes of 'a few N'")
-    burst_force_max: float = _p(0.0, "N", _A)
-    burst_duration_min: float = _p(0.5, "s", _A)
-    burst_duration_max: float = _p(1.5, "s", _A)
-    burst_gap_min: float = _p(1.0, "s", _A)
-    burst_gap_max: float = _p(4.0, "s", _A)
-    resist_fraction: float = _p(0.5, "-", f"{_A}: share of bursts that resist the motion (the rest assist)")
-    motion_eps: float = _p(0.01, "m/s", f"{_A}: the voluntary force fades below this handle speed")
-    tremor_amplitude: float = _p(0.0, "N", f"{_A}: small tremor force")
-    tremor_frequency: float = _p(5.0, "Hz", "pathological tremor 4-12 Hz, Parkinsonian rest tremor 4-6 Hz")
-    tremor_angle: float = _p(math.pi / 4, "rad", f"{_A}: tremor direction from the base x axis")
-    force_limit: float = _p(20.0, "N", f"{_A}: largest force a patient applies in these tasks")
-    horizon: float = _p(120.0, "s", "burst schedule length; it repeats afterwards")
-    seed: int = _p(0, "-", "seed of the burst schedule and tremor phase")
+    tone_period: float = param_field(12.0, "s", f"{_A}: period of the tone modulation")
+    burst_force_min: float = param_field(0.0, "N", f"{_A}: voluntary pushes of 'a few N'")
+    burst_force_max: float = param_field(0.0, "N", _A)
+    burst_duration_min: float = param_field(0.5, "s", _A)
+    burst_duration_max: float = param_field(1.5, "s", _A)
+    burst_gap_min: float = param_field(1.0, "s", _A)
+    burst_gap_max: float = param_field(4.0, "s", _A)
+    resist_fraction: float = param_field(0.5, "-",
+                                         f"{_A}: share of bursts that resist the motion (the rest assist)")
+    motion_eps: float = param_field(0.01, "m/s", f"{_A}: the voluntary force fades below this handle speed")
+    tremor_amplitude: float = param_field(0.0, "N", f"{_A}: small tremor force")
+    tremor_frequency: float = param_field(5.0, "Hz",
+                                          "pathological tremor 4-12 Hz, Parkinsonian rest tremor 4-6 Hz")
+    tremor_angle: float = param_field(math.pi / 4, "rad", f"{_A}: tremor direction from the base x axis")
+    force_limit: float = param_field(20.0, "N", f"{_A}: largest force a patient applies in these tasks")
+    horizon: float = param_field(120.0, "s", "burst schedule length; it repeats afterwards")
+    seed: int = param_field(0, "-", "seed of the burst schedule and tremor phase")
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 
-def _p(default: Any, unit: str, source: str) -> Any:
+def param_field(default: Any, unit: str, source: str) -> Any:
     """A dataclass field carrying its unit and source as metadata."""
     return field(default=default, metadata={"unit": unit, "source": source})
 
@@ -27,27 +27,28 @@ def _p(default: Any, unit: str, source: str) -> Any:
 class RobotParams:
     """Links, mass properties, mounting, joint ranges and workspace (joint-side quantities)."""
 
-    m1: float = _p(1.79, "kg", "paper Table 1")
-    m2: float = _p(0.65, "kg", "paper Table 1")
-    x1: float = _p(0.26, "m", "paper Table 1 (CoG of link 1 along x in frame {1})")
-    x2: float = _p(0.15, "m", "paper Table 1 (CoG of link 2 along x in frame {2})")
-    z2: float = _p(0.02, "m", "paper Table 1 (along the joint axis; no planar effect)")
-    l1: float = _p(0.30, "m", "assumption (l1 + l2 = 0.55 m reach, l1 > x1)")
-    l2: float = _p(0.25, "m", "assumption (l1 + l2 = 0.55 m reach)")
-    I1: float = _p(math.nan, "kg*m^2", "assumption: slender rod m1*l1^2/12 when NaN")
-    I2: float = _p(math.nan, "kg*m^2", "assumption: slender rod m2*l2^2/12 when NaN")
-    g: float = _p(9.81, "m/s^2", "standard gravity")
-    mounting: str = _p("vertical", "-", "assumption (paper: mountable horizontally or vertically)")
-    q1_min: float = _p(math.radians(-85.0), "rad", "paper section 2 (joint 1 range +-85 deg)")
-    q1_max: float = _p(math.radians(85.0), "rad", "paper section 2")
-    q2_min: float = _p(math.radians(-180.0), "rad", "paper section 2 (joint 2 range +-180 deg)")
-    q2_max: float = _p(math.radians(180.0), "rad", "paper section 2")
-    dq1_max: float = _p(2.5, "rad/s", "assumption (therapy speeds; 2.5 rad/s joint = 2390 rpm motor)")
-    dq2_max: float = _p(2.5, "rad/s", "assumption")
-    ws_x_min: float = _p(-0.55, "m", "paper Fig. 2 (horizontal reach +-0.55 m)")
-    ws_x_max: float = _p(0.55, "m", "paper Fig. 2")
-    ws_y_min: float = _p(0.10, "m", "paper Fig. 2 (vertical +0.10 to +0.55 m)")
-    ws_y_max: float = _p(0.55, "m", "paper Fig. 2")
+    m1: float = param_field(1.79, "kg", "paper Table 1")
+    m2: float = param_field(0.65, "kg", "paper Table 1")
+    x1: float = param_field(0.26, "m", "paper Table 1 (CoG of link 1 along x in frame {1})")
+    x2: float = param_field(0.15, "m", "paper Table 1 (CoG of link 2 along x in frame {2})")
+    z2: float = param_field(0.02, "m", "paper Table 1 (along the joint axis; no planar effect)")
+    l1: float = param_field(0.30, "m", "assumption (l1 + l2 = 0.55 m reach, l1 > x1)")
+    l2: float = param_field(0.25, "m", "assumption (l1 + l2 = 0.55 m reach)")
+    I1: float = param_field(math.nan, "kg*m^2", "assumption: slender rod m1*l1^2/12 when NaN")
+    I2: float = param_field(math.nan, "kg*m^2", "assumption: slender rod m2*l2^2/12 when NaN")
+    g: float = param_field(9.81, "m/s^2", "standard gravity")
+    mounting: str = param_field("vertical", "-", "assumption (paper: mountable horizontally or vertically)")
+    q1_min: float = param_field(math.radians(-85.0), "rad", "paper section 2 (joint 1 range +-85 deg)")
+    q1_max: float = param_field(math.radians(85.0), "rad", "paper section 2")
+    q2_min: float = param_field(math.radians(-180.0), "rad", "paper section 2 (joint 2 range +-180 deg)")
+    q2_max: float = param_field(math.radians(180.0), "rad", "paper section 2")
+    dq1_max: float = param_field(2.5, "rad/s",
+                                 "assumption (therapy speeds; 2.5 rad/s joint = 2390 rpm motor)")
+    dq2_max: float = param_field(2.5, "rad/s", "assumption")
+    ws_x_min: float = param_field(-0.55, "m", "paper Fig. 2 (horizontal reach +-0.55 m)")
+    ws_x_max: float = param_field(0.55, "m", "paper Fig. 2")
+    ws_y_min: float = param_field(0.10, "m", "paper Fig. 2 (vertical +0.10 to +0.55 m)")
+    ws_y_max: float = param_field(0.55, "m", "paper Fig. 2")
 
     @property
     def inertia1(self) -> float:
@@ -68,19 +69,19 @@ class RobotParams:
 class JointDriveParams:
     """One joint's actuator chain: motor, gearbox, friction and its current limits."""
 
-    kt: float = _p(0.0369, "N*m/A", "maxon EC 45 flat 70 W 24 V data sheet")
-    resistance: float = _p(0.608, "ohm", "maxon EC 45 flat 70 W (terminal resistance)")
-    inductance: float = _p(0.463e-3, "H", "maxon EC 45 flat 70 W (terminal inductance)")
-    rotor_inertia: float = _p(181e-7, "kg*m^2", "maxon EC 45 flat 70 W (181 g*cm^2)")
-    pole_pairs: int = _p(8, "-", "maxon EC 45 flat")
-    nominal_current: float = _p(3.21, "A", "maxon EC 45 flat 70 W (70 W on joint 1: assumption)")
-    gear_ratio: float = _p(100.0, "-", "paper section 2 (Harmonic Drive 100:1)")
-    gear_efficiency: float = _p(0.7, "-", "assumption (Harmonic Drive typical)")
-    viscous_friction: float = _p(0.02, "N*m*s/rad", "assumption (joint side, small)")
-    coulomb_friction: float = _p(0.03, "N*m", "assumption (joint side, small)")
-    current_limit_cont: float = _p(6.0, "A", "AMC ZB12A8 continuous current")
-    current_limit_peak: float = _p(12.0, "A", "AMC ZB12A8 peak current")
-    direction: int = _p(1, "-", "wiring sign: +1 or -1 (assumption +1)")
+    kt: float = param_field(0.0369, "N*m/A", "maxon EC 45 flat 70 W 24 V data sheet")
+    resistance: float = param_field(0.608, "ohm", "maxon EC 45 flat 70 W (terminal resistance)")
+    inductance: float = param_field(0.463e-3, "H", "maxon EC 45 flat 70 W (terminal inductance)")
+    rotor_inertia: float = param_field(181e-7, "kg*m^2", "maxon EC 45 flat 70 W (181 g*cm^2)")
+    pole_pairs: int = param_field(8, "-", "maxon EC 45 flat")
+    nominal_current: float = param_field(3.21, "A", "maxon EC 45 flat 70 W (70 W on joint 1: assumption)")
+    gear_ratio: float = param_field(100.0, "-", "paper section 2 (Harmonic Drive 100:1)")
+    gear_efficiency: float = param_field(0.7, "-", "assumption (Harmonic Drive typical)")
+    viscous_friction: float = param_field(0.02, "N*m*s/rad", "assumption (joint side, small)")
+    coulomb_friction: float = param_field(0.03, "N*m", "assumption (joint side, small)")
+    current_limit_cont: float = param_field(6.0, "A", "AMC ZB12A8 continuous current")
+    current_limit_peak: float = param_field(12.0, "A", "AMC ZB12A8 peak current")
+    direction: int = param_field(1, "-", "wiring sign: +1 or -1 (assumption +1)")
 
     @property
     def halls_per_motor_rev(self) -> int:
@@ -131,18 +132,19 @@ _JOINT2_SOURCES = {
 class AmplifierParams:
     """The ZB12A8 amplifier and the FPGA current loop that commands it."""
 
-    bus_voltage: float = _p(24.0, "V", "DESIGN.md section 3 (ZB12A8 20-80 V, bus 24 V)")
-    peak_time: float = _p(2.0, "s", "AMC ZB12A8 (peak current for 2 s, then fold back)")
-    current_loop_bandwidth: float = _p(500.0, "Hz", "assumption (PI designed by pole-zero cancellation)")
-    current_noise: float = _p(0.0, "A", "assumption: std of measured-current noise (0 = exact)")
+    bus_voltage: float = param_field(24.0, "V", "DESIGN.md section 3 (ZB12A8 20-80 V, bus 24 V)")
+    peak_time: float = param_field(2.0, "s", "AMC ZB12A8 (peak current for 2 s, then fold back)")
+    current_loop_bandwidth: float = param_field(500.0, "Hz",
+                                                "assumption (PI designed by pole-zero cancellation)")
+    current_noise: float = param_field(0.0, "A", "assumption: std of measured-current noise (0 = exact)")
 
 
 @dataclass(frozen=True)
 class TimingParams:
     """Loop periods of the FPGA and RT tiers."""
 
-    fpga_dt: float = _p(50e-6, "s", "paper section 6 (FPGA current loop every 50 us)")
-    rt_dt: float = _p(1e-3, "s", "paper (RT loop 1 kHz)")
+    fpga_dt: float = param_field(50e-6, "s", "paper section 6 (FPGA current loop every 50 us)")
+    rt_dt: float = param_field(1e-3, "s", "paper (RT loop 1 kHz)")
 
     @property
     def substeps(self) -> int:

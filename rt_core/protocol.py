@@ -72,7 +72,8 @@ MODE_NAMES = {
 MODE_CODES = {name: code for code, name in MODE_NAMES.items()}
 ANY_MODE = tuple(MODE_NAMES)
 
-_NAME_RE = re.compile(r"[a-z][a-z0-9_]{0,63}")
+_NAME_RE = re.compile(r"[a-z][a-z0-9_-]{0,63}")  # task and preset names: "joint-move", "paper-s3"
+_KEY_RE = re.compile(r"[a-z][a-z0-9_]{0,63}")  # parameter names: "move_time"
 _CLIENT_RE = re.compile(r"[A-Za-z0-9_.:@/-]{1,64}")
 _TOP_LEVEL_KEYS = frozenset({"cmd", "id", "args", "client", "lease"})
 
@@ -94,9 +95,9 @@ class ProtocolError(Exception):
 class Arg:
     """One argument of a command.
 
-    kind: "number" (int or float, converted to float), "int", "bool", "name" (lower-case
-    identifier), "text" (free string), "choice" (one of `choices`), "vec2" (list of exactly two
-    numbers), "params" (free-form map, checked for plainness and finiteness only; its meaning is the
+    kind: "name" (lower-case name: letters, digits, "_" and "-"), "text" (free string), "choice"
+    (one of `choices`), "vec2" (list of exactly two numbers in [lo, hi], converted to float),
+    "params" (free-form map, checked for plainness and finiteness only; its meaning is the
     handler's business).
     """
 
@@ -139,7 +140,7 @@ COMMANDS: dict[str, CommandSpec] = {c.name: c for c in (
                  "params": Arg("params", doc="task parameters (rt_core.tasks validates them)")}),
     CommandSpec("stop", "smooth stop of the running task, then hold (ENABLED)",
                 (MODE_RUNNING, MODE_STOPPING)),
-    CommandSpec("estop", "emergency stop: torque off now, from any mode", ANY_MODE,
+    CommandSpec("estop", "emergency stop from any mode; ESTOP until reset", ANY_MODE,
                 {"reason": Arg("text", doc="free text for the log")}, needs_lease=False),
     CommandSpec("reset", "clear a fault or e-stop once its cause is gone; ends in IDLE",
                 (MODE_FAULT, MODE_ESTOP)),
@@ -147,10 +148,11 @@ COMMANDS: dict[str, CommandSpec] = {c.name: c for c in (
                 (MODE_IDLE, MODE_ENABLED, MODE_RUNNING),
                 {"kp": Arg("vec2", doc="1/s^2", **_GAIN), "kd": Arg("vec2", doc="1/s", **_GAIN)},
                 require_one_of=("kp", "kd")),
-    CommandSpec("set_controller", "choose FBC or FBC + DFK (and optionally a preset)",
+    CommandSpec("set_controller", "choose FBC or FBC + DFK, optionally from a preset (rt_core.control)",
                 (MODE_IDLE, MODE_ENABLED),
                 {"kind": Arg("choice", required=True, choices=("fbc", "fbc_dfk")),
-                 "preset": Arg("name", doc="controller preset, e.g. paper or tuned")}),
+                 "preset": Arg("name", doc="gains and covariances of this preset, e.g. tuned, paper"),
+                 "covariances": Arg("name", doc="DFK covariances of another preset")}),
 )}
 
 
@@ -193,25 +195,29 @@ def _no_duplicate_keys(pairs: list[tuple[Any, Any]]) -> dict[Any, Any]:
     return out
 
 
+def _refuse_ext(code: int, data: bytes) -> Any:
+    raise ValueError(f"ext type {code} is not allowed")
+
+
 def _unpack(frame: bytes, max_bytes: int, pairs_hook: bool) -> Any:
     """Plain msgpack only: str as str, bin as bytes, no ext/timestamp types, no trailing bytes."""
     try:
         return msgpack.unpackb(
-            frame, raw=False, strict_map_key=True, use_list=True, max_ext_len=0,
+            frame, raw=False, strict_map_key=True, use_list=True, max_ext_len=0, ext_hook=_refuse_ext,
             max_str_len=max_bytes, max_bin_len=max_bytes, max_array_len=max_bytes, max_map_len=max_bytes,
             object_pairs_hook=_no_duplicate_keys if pairs_hook else None)
     except Exception as exc:  # msgpack reports malformed input through several exception types
         raise ProtocolError(BAD_MSGPACK, f"not plain msgpack: {type(exc).__name__}: {exc}") from None
 
 
-def _check_number(name: str, value: Any, arg: Arg) -> float:
+def _check_number(name: str, value: Any, lo: float = -math.inf, hi: float = math.inf) -> float:
     if not _is_number(value):
         raise ProtocolError(BAD_ARGS, f"{name}: expected a number, got {_kind_name(value)}")
     x = float(value)
     if not math.isfinite(x):
         raise ProtocolError(BAD_ARGS, f"{name}: not finite ({x})")
-    if not arg.lo <= x <= arg.hi:
-        raise ProtocolError(BAD_ARGS, f"{name}: {x} outside [{arg.lo}, {arg.hi}]")
+    if not lo <= x <= hi:
+        raise ProtocolError(BAD_ARGS, f"{name}: {x} outside [{lo}, {hi}]")
     return x
 
 
@@ -230,7 +236,7 @@ def _check_params(name: str, value: Any, depth: int) -> Any:
     if isinstance(value, bool):
         return value
     if _is_number(value):
-        return _check_number(name, value, Arg("number")) if isinstance(value, float) else value
+        return _check_number(name, value) if isinstance(value, float) else value
     if isinstance(value, str):
         return _check_string(name, value, MAX_TEXT_LEN)
     if isinstance(value, list):
@@ -238,7 +244,7 @@ def _check_params(name: str, value: Any, depth: int) -> Any:
     if isinstance(value, dict):
         out = {}
         for k, v in value.items():
-            if not isinstance(k, str) or not _NAME_RE.fullmatch(k):
+            if not isinstance(k, str) or not _KEY_RE.fullmatch(k):
                 raise ProtocolError(BAD_ARGS, f"{name}: key {k!r} is not a lower-case identifier")
             out[k] = _check_params(f"{name}.{k}", v, depth + 1)
         return out
@@ -247,21 +253,9 @@ def _check_params(name: str, value: Any, depth: int) -> Any:
 
 def _check_arg(name: str, value: Any, arg: Arg) -> Any:
     """One argument against its schema; returns the normalised value."""
-    if arg.kind == "number":
-        return _check_number(name, value, arg)
-    if arg.kind == "int":
-        if not _is_int(value):
-            raise ProtocolError(BAD_ARGS, f"{name}: expected an int, got {_kind_name(value)}")
-        if not arg.lo <= value <= arg.hi:
-            raise ProtocolError(BAD_ARGS, f"{name}: {value} outside [{arg.lo}, {arg.hi}]")
-        return value
-    if arg.kind == "bool":
-        if not isinstance(value, bool):
-            raise ProtocolError(BAD_ARGS, f"{name}: expected a bool, got {_kind_name(value)}")
-        return value
     if arg.kind == "name":
         if not _NAME_RE.fullmatch(_check_string(name, value, MAX_NAME_LEN)):
-            raise ProtocolError(BAD_ARGS, f"{name}: {value!r} is not a lower-case identifier")
+            raise ProtocolError(BAD_ARGS, f"{name}: {value!r} is not a lower-case name")
         return value
     if arg.kind == "text":
         return _check_string(name, value, MAX_TEXT_LEN)
@@ -272,7 +266,7 @@ def _check_arg(name: str, value: Any, arg: Arg) -> Any:
     if arg.kind == "vec2":
         if not isinstance(value, list) or len(value) != 2:
             raise ProtocolError(BAD_ARGS, f"{name}: expected an array of 2 numbers")
-        return [_check_number(f"{name}[{i}]", v, arg) for i, v in enumerate(value)]
+        return [_check_number(f"{name}[{i}]", v, arg.lo, arg.hi) for i, v in enumerate(value)]
     if arg.kind == "params":
         if not isinstance(value, dict):
             raise ProtocolError(BAD_ARGS, f"{name}: expected a map, got {_kind_name(value)}")

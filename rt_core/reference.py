@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from rt_core.control import (
+    FRICTION_EPS,
     O_SIZE,
     ControllerConfig,
     control_step,
@@ -76,6 +77,9 @@ class ReferenceController:
         self.model = pack_model(p, config.include_rotor)
         self.tau_max = np.array([j.current_limit_peak * j.torque_per_amp for j in p.joints])
         self.torque_per_amp = np.array([j.direction * j.torque_per_amp for j in p.joints])
+        on = config.friction_comp
+        self.viscous = np.array([j.viscous_friction if on else 0.0 for j in p.joints])
+        self.coulomb = np.array([j.coulomb_friction if on else 0.0 for j in p.joints])
         q0 = np.asarray(q0, dtype=float)
         dq0 = np.zeros(2) if dq0 is None else np.asarray(dq0, dtype=float)
         self.x = np.zeros(8)
@@ -83,7 +87,8 @@ class ReferenceController:
         self.x[list(_DTH)] = dq0
         self.P = np.diag(config.p0)
 
-    def step(self, q_meas: ArrayLike, dq_meas: ArrayLike, ref: ArrayLike) -> np.ndarray:
+    def step(self, q_meas: ArrayLike, dq_meas: ArrayLike, ref: ArrayLike, torque_on: bool = True
+             ) -> np.ndarray:
         """One cycle; same inputs and output layout as `control_step`."""
         z = np.asarray(q_meas, dtype=float)
         dq_meas = np.asarray(dq_meas, dtype=float)
@@ -105,12 +110,15 @@ class ReferenceController:
         vt = ref[:, 2] + self.kd * (ref[:, 1] - dq) + self.kp * (ref[:, 0] - q) - comp
         m11, m12, m22 = mass_k(self.model, q[1])
         M = np.array([[m11, m12], [m12, m22]])
-        bias = np.array(bias_k(self.model, q[0], q[1], dq[0], dq[1]))
+        v = ref[:, 1]
+        friction = self.viscous * v + self.coulomb * v / np.sqrt(v**2 + FRICTION_EPS**2)
+        bias = np.array(bias_k(self.model, q[0], q[1], dq[0], dq[1])) + friction
         tau_raw = M @ vt + bias
         finite = np.isfinite(tau_raw)
         safe = np.where(finite, tau_raw, 0.0)  # a non-finite request becomes zero torque
-        tau = np.clip(safe, -self.tau_max, self.tau_max)
-        sat = (~finite | (np.abs(safe) > self.tau_max)).astype(float)
+        tau_max = self.tau_max if torque_on else np.zeros(2)
+        tau = np.clip(safe, -tau_max, tau_max)
+        sat = (~finite | (np.abs(safe) > tau_max)).astype(float) if torque_on else np.zeros(2)
         vt_applied = np.linalg.solve(M, tau - bias)
         # time update with the flat input actually applied
         self.x = self.Ad @ self.x + self.Bd @ vt_applied
@@ -161,7 +169,7 @@ def _compiled_loop(K: np.ndarray, S: np.ndarray, q: np.ndarray, dq: np.ndarray, 
                    out: np.ndarray, n: int) -> None:
     """n control steps inside compiled code: the cost the offline simulator pays per RT cycle."""
     for _ in range(n):
-        control_step(K, S, q, dq, ref, out)
+        control_step(K, S, q, dq, ref, True, out)
 
 
 def benchmark(n: int = 200_000, n_reference: int = 5_000, kind: str = "fbc_dfk") -> dict[str, float]:
@@ -174,7 +182,7 @@ def benchmark(n: int = 200_000, n_reference: int = 5_000, kind: str = "fbc_dfk")
     ref = np.array([0.1, 0.0, 0.0, 0.2, 0.0, 0.0])
     out = np.zeros(O_SIZE)
     _compiled_loop(K, S, q, dq, ref, out, 10)  # compile / load the cache
-    control_step(K, S, q, dq, ref, out)
+    control_step(K, S, q, dq, ref, True, out)
 
     def best(fn: object, count: int) -> float:
         times = []
@@ -186,7 +194,7 @@ def benchmark(n: int = 200_000, n_reference: int = 5_000, kind: str = "fbc_dfk")
 
     def from_python(count: int) -> None:
         for _ in range(count):
-            control_step(K, S, q, dq, ref, out)
+            control_step(K, S, q, dq, ref, True, out)
 
     ctrl = ReferenceController(config, q0=(0.1, 0.2))
 

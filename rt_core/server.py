@@ -22,7 +22,6 @@ from rt_core.protocol import (
     DEFAULT_COMMAND_ENDPOINT,
     INTERNAL,
     MAX_REQUEST_BYTES,
-    TOO_LARGE,
     ProtocolError,
     Request,
     decode_request,
@@ -152,7 +151,7 @@ class CommandServer:
                 peer = _peer_address(frames[0])
                 reply = self.process([f.bytes for f in frames], peer)
                 sock.send(reply)
-        except zmq.ZMQError as exc:
+        except zmq.ZMQError as exc:  # the socket itself is broken (clients cannot cause this)
             if exc.errno != zmq.ETERM:
                 log.exception("command socket failed; server stops")
         finally:
@@ -167,5 +166,3 @@ def _peer_address(frame: zmq.Frame) -> str | None:
     except zmq.ZMQError:
         return None
 
-
-__all__ = ["CommandHandler", "CommandRejected", "CommandServer", "HARD_LIMIT_FACTOR", "TOO_LARGE"]

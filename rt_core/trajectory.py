@@ -102,7 +102,7 @@ class Trajectory:
 
     @property
     def space(self) -> str:
-        """"cartesian" if any phase was planned in Cartesian space, else "joint"."""
+        """CARTESIAN if any phase was planned in Cartesian space, else JOINT (sets the checks)."""
         return CARTESIAN if any(ph.space == CARTESIAN for ph in self.phases) else JOINT
 
     @property
@@ -111,6 +111,15 @@ class Trajectory:
 
     def __len__(self) -> int:
         return self.t.shape[0]
+
+    def truncated(self, duration: float) -> Trajectory:
+        """The samples with t <= duration (a shorter simulation); phases are clipped. The result may
+        end in motion, so it is for simulation, not for `validate`."""
+        n = max(1, int(np.searchsorted(self.t, duration + 1e-9, side="right")))
+        cut = tuple(Phase(ph.name, ph.space, ph.start, min(ph.stop, n)) for ph in self.phases if ph.start < n)
+        xy, dxy = (None, None) if self.xy is None else (self.xy[:n], self.dxy[:n])
+        return Trajectory(self.t[:n], self.q[:n], self.dq[:n], self.ddq[:n], self.name, cut, xy, dxy,
+                          self.limits_lifted, self.note)
 
     def ref_array(self) -> np.ndarray:
         """Contiguous float64 (N, 6) [q1, dq1, ddq1, q2, dq2, ddq2]: the table the RT step indexes."""
@@ -348,7 +357,7 @@ def _check_finite(traj: Trajectory, names: Sequence[str]) -> None:
         raise TrajectoryError(f"{traj.name}: non-finite {name}{axis} at {when}: {arr[tuple([k, *rest])]}")
 
 
-def _check_bound(traj: Trajectory, values: np.ndarray, lo: float, hi: float, what: str, unit: str,
+def _check_bound(traj: Trajectory, values: np.ndarray, lo: float, hi: float, what: str, limit: str,
                  show: Callable[[float], str]) -> None:
     """Raise if values leaves [lo, hi], naming the worst sample and when the excursion began."""
     excess = np.maximum(values - hi, lo - values)
@@ -358,8 +367,7 @@ def _check_bound(traj: Trajectory, values: np.ndarray, lo: float, hi: float, wha
         v = float(values[k])
         side, lim = ("upper", hi) if v > hi else ("lower", lo)
         raise TrajectoryError(f"{traj.name}: {what} {show(v)} at t = {traj.t[k]:.3f} s exceeds its "
-                              f"{side} limit {show(lim)}{unit} (first beyond it at t = "
-                              f"{traj.t[bad[0]]:.3f} s)")
+                              f"{side} {limit} {show(lim)} (first beyond it at t = {traj.t[bad[0]]:.3f} s)")
 
 
 def validate(traj: Trajectory, params: ItbotParams, q_start: ArrayLike | None = None,
@@ -400,12 +408,12 @@ def validate(traj: Trajectory, params: ItbotParams, q_start: ArrayLike | None = 
     if traj.limits_lifted:
         return
     for j, (lo, hi, vmax) in enumerate(((r.q1_min, r.q1_max, r.dq1_max), (r.q2_min, r.q2_max, r.dq2_max))):
-        _check_bound(traj, traj.q[:, j], lo, hi, f"joint {j + 1} position", "", _deg)
-        _check_bound(traj, traj.dq[:, j], -vmax, vmax, f"joint {j + 1} velocity", " rad/s",
-                     lambda v: f"{v:+.4f}")
+        _check_bound(traj, traj.q[:, j], lo, hi, f"joint {j + 1} position", "limit", _deg)
+        _check_bound(traj, traj.dq[:, j], -vmax, vmax, f"joint {j + 1} velocity", "limit",
+                     lambda v: f"{v:+.4f} rad/s")
     for i, (axis, lo, hi) in enumerate((("x", r.ws_x_min, r.ws_x_max), ("y", r.ws_y_min, r.ws_y_max))):
-        _check_bound(traj, xy[:, i], lo, hi, f"end-effector {axis}", " m (workspace)",
-                     lambda v: f"{v:+.4f}")
+        _check_bound(traj, xy[:, i], lo, hi, f"end-effector {axis}", "workspace limit",
+                     lambda v: f"{v:+.4f} m")
     for k, when in ((0, "start"), (len(traj) - 1, "end")):
         j = int(np.argmax(np.abs(traj.dq[k])))
         if abs(traj.dq[k, j]) > REST_TOL:

@@ -33,13 +33,21 @@ from rt_core.control import (
     S_VT,
     ControllerConfig,
     ControllerConfigError,
+    FRICTION_EPS,
     control_step,
     new_controller_state,
     pack_controller,
     preset,
 )
 from rt_core.jit import njit
-from rt_core.model import forward_dynamics_k, inverse_dynamics, pack_model
+from rt_core.model import (
+    forward_dynamics,
+    forward_dynamics_k,
+    inverse_dynamics,
+    mass_matrix,
+    pack_model,
+    reflected_inertia,
+)
 from rt_core.params import DEFAULT_PARAMS
 from rt_core.reference import ReferenceController, discretise, disturbance_response, extended_model
 
@@ -89,7 +97,7 @@ def _closed_loop(K, S, P, x, ref, tau_dist, d_acc, res, measure_dq, qtrue, outs)
         for j in range(2):
             q[j] = math.floor(x[j] / res) * res if res > 0.0 else x[j]
             dq[j] = x[2 + j] if measure_dq else math.nan
-        control_step(K, S, q, dq, ref[k], outs[k])
+        control_step(K, S, q, dq, ref[k], True, outs[k])
         for s in range(tau_dist.shape[1]):
             _rk4(P, x, outs[k, O_TAU] + tau_dist[k, s, 0], outs[k, O_TAU + 1] + tau_dist[k, s, 1],
                  d_acc[0], d_acc[1], h)
@@ -157,8 +165,8 @@ def test_chain_is_nilpotent_and_zoh_matches_the_exponential():
     ad4 = K[K_AD:K_AD + 16].reshape(4, 4)
     for j in range(2):
         ix = dfk.joint_index(j)
-        np.testing.assert_array_equal(ad4, Ad[np.ix_(ix, ix)])
-        np.testing.assert_array_equal(K[K_BD:K_BD + 4], Bd[list(ix), j])
+        np.testing.assert_allclose(ad4, Ad[np.ix_(ix, ix)], rtol=1e-15, atol=0)
+        np.testing.assert_allclose(K[K_BD:K_BD + 4], Bd[list(ix), j], rtol=1e-15, atol=0)
 
 
 def test_zoh_matches_fine_integration_of_a_held_input():
@@ -175,7 +183,7 @@ def test_zoh_matches_fine_integration_of_a_held_input():
         k3 = f(x + 0.5 * h * k2)
         k4 = f(x + h * k3)
         x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    np.testing.assert_allclose(Ad @ x0 + Bd @ u, x, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(Ad @ x0 + Bd @ u, x, rtol=0, atol=1e-12)  # Ad[0, 3] = T^3/6 ~ 1.7e-10
 
 
 # ------------------------------------------------------------------ compiled step == 8x8 reference
@@ -197,35 +205,45 @@ def _random_sequence(rng, n, quantize):
     return q, dq, ref
 
 
-def _compare(config, q, dq, ref, q0, dq0):
+def _compare(config, q, dq, ref, q0, dq0, torque_on=None):
+    """Replay inputs through both; every output channel within 1e-9 of its own scale (1 + max |x|).
+
+    The scale matters on long replays only: with d_hat compensation the controller has integral
+    action (poles at z = 1), so in an open-loop replay rounding differences random-walk (about
+    1e-10 of the channel's range after 20 s); in closed loop the plant feedback removes them.
+    """
     K = pack_controller(config)
     S = new_controller_state(config, q0, dq0)
     ctrl = ReferenceController(config, q0=q0, dq0=dq0)
     out = np.zeros(O_SIZE)
+    scale = np.ones(O_SIZE)
     saturated = 0
+    on = np.ones(q.shape[0], bool) if torque_on is None else torque_on
     for k in range(q.shape[0]):
-        control_step(K, S, q[k], dq[k], ref[k], out)
-        expected = ctrl.step(q[k], dq[k], ref[k])
-        np.testing.assert_allclose(out, expected, rtol=1e-9, atol=1e-9, err_msg=f"step {k}")
+        control_step(K, S, q[k], dq[k], ref[k], bool(on[k]), out)
+        expected = ctrl.step(q[k], dq[k], ref[k], bool(on[k]))
+        scale = np.maximum(scale, 1.0 + np.abs(expected))
+        bad = np.abs(out - expected) > 1e-9 * scale
+        assert not bad.any(), f"step {k}: channels {np.flatnonzero(bad)}: {out[bad]} != {expected[bad]}"
         saturated += int(out[O_SAT] + out[O_SAT + 1] > 0)
-    np.testing.assert_allclose(S[dfk.S_X:dfk.S_X + 8], ctrl.x, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(S[dfk.S_X:dfk.S_X + 8], ctrl.x, rtol=1e-9, atol=1e-9 * scale.max())
     P = dfk.covariance_matrix(S)
-    scale = np.sqrt(np.outer(np.diag(ctrl.P), np.diag(ctrl.P)))
-    assert np.all(np.abs(P - ctrl.P) <= 1e-9 * scale)
+    assert np.all(np.abs(P - ctrl.P) <= 1e-9 * np.sqrt(np.outer(np.diag(ctrl.P), np.diag(ctrl.P))))
     return saturated
-
 
 
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), kind=st.sampled_from(["fbc", "fbc_dfk"]), measured=st.booleans(),
-       saturate=st.booleans(), covariances=st.sampled_from(["tuned", "paper", "random"]))
-def test_compiled_step_equals_numpy_reference(seed, kind, measured, saturate, covariances):
+       saturate=st.booleans(), covariances=st.sampled_from(["tuned", "paper", "random"]),
+       friction=st.booleans(), torque_gaps=st.booleans())
+def test_compiled_step_equals_numpy_reference(seed, kind, measured, saturate, covariances, friction,
+                                              torque_gaps):
     rng = np.random.default_rng(seed)
     n = 400
     q, dq, ref = _random_sequence(rng, n, quantize=not measured)
     if not measured:
         dq[:] = np.nan
-    config = preset("tuned", kind=kind)
+    config = preset("tuned", kind=kind).with_changes(friction_comp=friction)
     if covariances == "paper":
         config = config.with_covariances_of(PRESETS["paper"])
     elif covariances == "random":
@@ -237,7 +255,8 @@ def test_compiled_step_equals_numpy_reference(seed, kind, measured, saturate, co
         ref[:, [0, 3]] += rng.choice([-2.0, 2.0], 2)
     else:
         config = config.with_changes(kp=tuple(rng.uniform(1, 200, 2)), kd=tuple(rng.uniform(1, 60, 2)))
-    saturated = _compare(config, q, dq, ref, q[0], dq[0] if measured else None)
+    torque_on = rng.random(n) > 0.3 if torque_gaps else None  # drives switched off now and then
+    saturated = _compare(config, q, dq, ref, q[0], dq[0] if measured else None, torque_on)
     if saturate:
         assert saturated > 0
 
@@ -256,13 +275,14 @@ def test_compiled_step_equals_reference_over_a_closed_loop_run():
 
 
 def test_perfect_start_gives_the_inverse_dynamics_torque():
-    """Exact model, no disturbance, estimate = true state = reference: tau = M ddq_r + C dq_r + G."""
+    """Exact model, no disturbance, estimate = true state = reference: tau = M ddq_r + C dq_r + G
+    (friction compensation off: this harness's plant has no friction; its term is tested below)."""
     t, ref = paper_reference(2.0)
     x0 = np.array([ref[0, 0], ref[0, 3], ref[0, 1], ref[0, 4]])
     for kind in ("fbc", "fbc_dfk"):
-        config = preset("paper-s3", kind=kind)
+        config = preset("paper-s3", kind=kind).with_changes(friction_comp=False)
         K, S, out = pack_controller(config), new_controller_state(config, x0[:2], x0[2:]), np.zeros(O_SIZE)
-        control_step(K, S, x0[:2].copy(), x0[2:].copy(), ref[0], out)
+        control_step(K, S, x0[:2].copy(), x0[2:].copy(), ref[0], True, out)
         expected = inverse_dynamics(ref[0, [0, 3]], ref[0, [1, 4]], ref[0, [2, 5]], include_rotor=True)
         np.testing.assert_allclose(out[O_TAU:O_TAU + 2], expected, rtol=1e-12, atol=1e-12)
         # and it keeps doing so along the trajectory (the exact-velocity loop tracks closely)
@@ -310,7 +330,10 @@ def test_constant_disturbance_is_estimated_and_removed():
     np.testing.assert_allclose(q_ref - qtrue[-1], -d / kp, rtol=0.01)
     for measured, res in ((True, 0.0), (False, RES)):
         qtrue, outs, _ = run(config, ref, x0, d_acc=d, res=res, measure_dq=measured)
-        np.testing.assert_allclose(outs[-500:, O_DHAT:O_DHAT + 2].mean(axis=0), d, rtol=0.01)
+        # halls: the robot rests within one count, and a sub-count offset e of the estimate shifts
+        # the balance d_hat = d + kp e by up to kp * RES (0.13 rad/s^2)
+        tol = kp * RES if res else 1e-3 * np.abs(d)
+        assert np.all(np.abs(outs[-500:, O_DHAT:O_DHAT + 2].mean(axis=0) - d) < tol)
         # removed: the residual error is a hall count at most, against |d|/kp = 0.03..0.05 rad without it
         assert np.all(np.abs(q_ref - qtrue[-500:]) < (RES if res else 1e-6))
 
@@ -321,16 +344,20 @@ def test_saturation_limits_torque_and_the_filter_uses_the_applied_input(measured
     q_ref = np.array([1.5, -1.5])
     x0 = np.array([0.0, 0.0, 0.0, 0.0])
     config = PRESETS["tuned"].with_changes(kp=(2000.0, 2000.0), kd=(90.0, 90.0))
-    qtrue, outs, _ = run(config, constant_ref(q_ref, n), x0, res=0.0 if measured else RES, measure_dq=measured)
+    qtrue, outs, _ = run(config, constant_ref(q_ref, n), x0, res=0.0 if measured else RES,
+                         measure_dq=measured)
     tau_max = pack_actuation()[A_TAUMAX1:A_TAUMAX1 + 2]
     assert np.all(np.abs(outs[:, O_TAU:O_TAU + 2]) <= tau_max)
     sat = outs[:, O_SAT:O_SAT + 2] > 0
     assert sat[:50].all() and not sat[-100:].any()
     assert np.all(np.abs(outs[sat[:, 0], O_TAU_RAW]) > tau_max[0])
     # the model is exact, so with the applied flat input in the time update there is nothing to
-    # "explain" as disturbance even while saturated (the commanded input would imply a huge d)
-    assert np.max(np.abs(outs[:, O_DHAT:O_DHAT + 2])) < 0.05 * np.max(np.abs(outs[:, O_TAU_RAW]))
-    assert np.max(np.abs(outs[sat[:, 0], O_DHAT])) < 1.0
+    # "explain" as disturbance even while saturated; the commanded input would imply d = vt_cmd - vt
+    m = np.array([mass_matrix(q) + np.diag(reflected_inertia()) for q in outs[:, O_QHAT:O_QHAT + 2]])
+    excess = outs[:, O_TAU_RAW:O_TAU_RAW + 2] - outs[:, O_TAU:O_TAU + 2]
+    vt_gap = np.linalg.solve(m, excess[..., None])[..., 0]
+    assert np.max(np.abs(vt_gap)) > 1000.0
+    assert np.max(np.abs(outs[:, O_DHAT:O_DHAT + 2])) < (1.0 if measured else 0.02 * np.max(np.abs(vt_gap)))
     np.testing.assert_allclose(qtrue[-1], q_ref, atol=2 * RES)
 
 
@@ -340,7 +367,7 @@ def test_one_saturated_step_in_detail():
     out = np.zeros(O_SIZE)
     before = S.copy()
     ref = np.array([2.0, 0.0, 0.0, -2.0, 0.0, 0.0])  # kp * 2 rad on ~0.4 kg m^2: > 31 N m
-    control_step(K, S, np.zeros(2), np.zeros(2), ref, out)
+    control_step(K, S, np.zeros(2), np.zeros(2), ref, True, out)
     assert out[O_SAT] == 1.0 and abs(out[O_TAU]) == K[K_TAUMAX]
     vt_cmd = ref[[2, 5]] + K[K_KP:K_KP + 2] * ref[[0, 3]]
     va = np.array(forward_dynamics_k(pack_model(), 0.0, 0.0, 0.0, 0.0, out[O_TAU], out[O_TAU + 1]))
@@ -358,7 +385,7 @@ def test_one_saturated_step_in_detail():
 def test_non_finite_measurement_commands_zero_torque():
     config = PRESETS["tuned"]
     K, S, out = pack_controller(config), new_controller_state(config, (0.0, 0.0)), np.zeros(O_SIZE)
-    control_step(K, S, np.array([math.nan, 0.0]), np.full(2, math.nan), np.zeros(6), out)
+    control_step(K, S, np.array([math.nan, 0.0]), np.full(2, math.nan), np.zeros(6), True, out)
     assert out[O_TAU] == 0.0 and out[O_SAT] == 1.0 and math.isnan(out[O_TAU_RAW])
 
 
@@ -394,6 +421,8 @@ def scenarios():
                                ("S2", preset("paper-s3", kind="fbc"), xi),
                                ("S3", PRESETS["paper-s3"], xi),
                                ("S3-literal", PRESETS["paper"], xi)]:
+        # this harness's plant is frictionless, so the law must not compensate friction
+        config = config.with_changes(friction_comp=False)
         qtrue, outs, _ = run(config, ref, x0, tau_dist=dist, **hall)
         result[name] = metrics(ref, qtrue)
     return result
@@ -433,7 +462,8 @@ def test_presets_hold_the_documented_values():
     assert preset("paper", kind="fbc").kind == "fbc"
     with pytest.raises(ControllerConfigError, match="nope"):
         preset("nope")
-    assert pack_controller(tuned).shape == (K_SIZE,) and new_controller_state(tuned, (0, 0)).shape == (S_SIZE,)
+    assert pack_controller(tuned).shape == (K_SIZE,)
+    assert new_controller_state(tuned, (0, 0)).shape == (S_SIZE,)
 
 
 @pytest.mark.parametrize("field,value,fragment", [
@@ -476,5 +506,34 @@ def test_state_starts_from_the_given_estimate():
     with pytest.raises(ValueError):
         new_controller_state(c, (math.nan, 0.0))
     out = np.zeros(O_SIZE)
-    control_step(pack_controller(c), S, np.array([0.1, -0.2]), np.full(2, math.nan), np.zeros(6), out)
+    control_step(pack_controller(c), S, np.array([0.1, -0.2]), np.full(2, math.nan), np.zeros(6), True,
+                 out)
     assert out[O_QHAT] == pytest.approx(0.1) and out[O_DQHAT] == pytest.approx(0.5)
+
+
+def test_torque_off_outputs_zero_and_the_filter_predicts_the_free_fall():
+    """Drives off: zero torque, and the time update uses the flat input of zero torque, so the
+    predicted velocity follows the arm falling under gravity instead of the law's intent."""
+    config = preset("tuned")
+    q0 = np.array([0.3, 1.0])
+    K, S, out = pack_controller(config), new_controller_state(config, q0), np.zeros(O_SIZE)
+    control_step(K, S, q0.copy(), np.full(2, math.nan), np.array([1.0, 0, 0, 1.0, 0, 0]), False, out)
+    np.testing.assert_array_equal(out[O_TAU:O_TAU + 2], 0.0)
+    assert out[O_TAU_RAW] != 0.0 and out[O_SAT] == 0.0
+    falling = forward_dynamics(q0, [0.0, 0.0], [0.0, 0.0], include_rotor=True)
+    np.testing.assert_allclose(out[O_VT:O_VT + 2], falling, rtol=1e-9)
+
+
+def test_friction_compensation_can_be_switched_off():
+    t, ref = paper_reference(1.0)
+    x0 = np.array([ref[500, 0], ref[500, 3], ref[500, 1], ref[500, 4]])
+    taus = []
+    for comp in (True, False):
+        config = preset("paper-s3", kind="fbc").with_changes(friction_comp=comp)
+        K, S, out = pack_controller(config), new_controller_state(config, x0[:2], x0[2:]), np.zeros(O_SIZE)
+        control_step(K, S, x0[:2].copy(), x0[2:].copy(), ref[500], True, out)
+        taus.append(out[O_TAU:O_TAU + 2].copy())
+    v = ref[500, [1, 4]]
+    expected = [j.viscous_friction * v[i] + j.coulomb_friction * v[i] / math.hypot(v[i], FRICTION_EPS)
+                for i, j in enumerate(DEFAULT_PARAMS.joints)]
+    np.testing.assert_allclose(taus[0] - taus[1], expected, rtol=1e-9)

@@ -45,8 +45,8 @@ def test_mdot_minus_2c_is_skew_symmetric(q1, q2, dq1, dq2):
 def test_jacobian_equals_finite_differences_of_fk(q1, q2):
     q = np.array([q1, q2])
     h = 1e-7
-    fd = np.column_stack([(model.forward_kinematics(q + h * e) - model.forward_kinematics(q - h * e)) / (2 * h)
-                          for e in np.eye(2)])
+    fk = model.forward_kinematics
+    fd = np.column_stack([(fk(q + h * e) - fk(q - h * e)) / (2 * h) for e in np.eye(2)])
     np.testing.assert_allclose(model.jacobian(q), fd, atol=1e-7)
 
 

@@ -33,8 +33,7 @@ def test_every_task_builds_with_defaults_and_validates(task, q_start):
     np.testing.assert_array_equal(traj.dq[0], 0.0)
     tr.validate(traj, P, q_start=q_start)
     assert traj.limits_lifted == TASKS[task].limits_lifted
-    step = np.abs(np.diff(traj.q, axis=0)).max()
-    assert step < 3.0 * tr.DT_CHECK if hasattr(tr, "DT_CHECK") else step < 0.01  # no jumps
+    assert np.abs(np.diff(traj.q, axis=0)).max() <= P.robot.dq1_max * P.timing.rt_dt  # no jumps
 
 
 def test_task_away_from_its_start_point_gets_an_approach():
@@ -143,7 +142,7 @@ def test_any_value_builds_or_is_named(task_param, value):
     except TaskError as exc:
         assert f"parameter '{name}'" in str(exc)
     except TrajectoryError as exc:
-        assert str(exc).startswith(task)
+        assert task in str(exc)
     else:
         tr.validate(traj, P, q_start=HOME)
 

@@ -120,13 +120,15 @@ def test_joint_limit_violation_names_joint_time_and_value():
 def test_workspace_violation_named():
     target = np.array([0.0, math.radians(20.0)])  # arm folded: handle at y ~ 0.065 m
     traj = tr.min_jerk_joint(HOME, target, 3.0, P)
-    with pytest.raises(TrajectoryError, match=r"end-effector y \+0\.0\d+ at t = .* lower limit \+0\.1000"):
+    pattern = r"end-effector y \+0\.0\d+ m at t = 3\.000 s exceeds its lower workspace limit \+0\.1000 m"
+    with pytest.raises(TrajectoryError, match=pattern):
         tr.validate(traj, P)
 
 
 def test_velocity_limit_named():
     traj = tr.min_jerk_joint(HOME, HOME + np.array([0.0, 1.2]), 0.5, P)
-    with pytest.raises(TrajectoryError, match=r"joint 2 velocity \+\d\.\d{4} at t = .* upper limit \+2\.5000"):
+    pattern = r"joint 2 velocity \+\d\.\d{4} rad/s at t = .* upper limit \+2\.5000 rad/s"
+    with pytest.raises(TrajectoryError, match=pattern):
         tr.validate(traj, P)
 
 
@@ -190,3 +192,13 @@ def test_bad_durations_and_shapes_rejected():
             tr.min_jerk_joint(HOME, HOME, duration, P)
     with pytest.raises(TrajectoryError, match="shape"):
         Trajectory(np.zeros(3), np.zeros((3, 2)), np.zeros((2, 2)), np.zeros((3, 2)), "x", ())
+
+
+def test_truncated_keeps_the_first_seconds_and_clips_phases():
+    traj = tr.concatenate([tr.min_jerk_joint(HOME, HOME + 0.2, 1.0, P, name="a"),
+                           tr.hold(HOME + 0.2, 1.0, P, name="b")], P, "ab")
+    short = traj.truncated(0.5)
+    assert len(short) == 501 and short.t[-1] == pytest.approx(0.5)
+    np.testing.assert_array_equal(short.q, traj.q[:501])
+    assert [(ph.name, ph.start, ph.stop) for ph in short.phases] == [("a", 0, 501)]
+    assert len(traj.truncated(5.0)) == len(traj)

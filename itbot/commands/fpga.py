@@ -1,5 +1,5 @@
-"""`itbot fpga [--endpoint ENDPOINT] [--config FILE] [--q0 Q1 Q2]`: run the FPGA emulation as its
-own process (ZeroMQ ROUTER, one msgpack request per RT cycle; see docs/PLANTS.md)."""
+"""`itbot fpga [--endpoint ENDPOINT] [--config FILE] [--q0 Q1 Q2] [--interaction PRESET]`: run the FPGA
+emulation as its own process (ZeroMQ ROUTER, one msgpack request per RT cycle; see docs/PLANTS.md)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML file of parameter overrides")
     p.add_argument("--q0", nargs=2, type=float, metavar=("Q1", "Q2"), default=(0.0, 0.0),
                    help="initial joint angles in rad (default 0 0)")
+    p.add_argument("--interaction", default="none", metavar="PRESET",
+                   help="patient hand model at the handle (rt_core.interaction preset; default none)")
     p.add_argument("--quiet", action="store_true", help="do not print the serving line")
+    p.add_argument("--parent-pid", type=int, metavar="PID",
+                   help="exit when process PID stops being the parent (used by the fpga plant's spawn)")
     p.set_defaults(handler=run)
 
 
@@ -32,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from fpga_sim.process import serve
 
     try:
-        return serve(args.endpoint, params, tuple(args.q0), quiet=args.quiet)
+        return serve(args.endpoint, params, tuple(args.q0), args.interaction, quiet=args.quiet,
+                     parent_pid=args.parent_pid)
     except (ValueError, OSError) as exc:
         raise CliError(str(exc)) from None

@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     m = result.metrics()
     summary = {"scenario": result.scenario, "fidelity": result.fidelity, "controller": result.controller,
-               "duration_s": round(float(result.t[-1] + params.timing.rt_dt), 6), **m,
+               "duration_s": round(float(result.t[-1]), 6), **m,
                "rtf": result.rtf, "notes": result.notes}
     if args.plot:
         from hmi.plots import plot_cartesian, plot_joint_tracking

@@ -1,0 +1,399 @@
+"""RT -> non-RT telemetry: a preallocated sample ring written by the compiled RT cycle and a publisher
+thread that ships it over ZeroMQ PUB without ever making the RT cycle wait.
+
+The ring is a float64 array `ring[slots, T_SIZE]` plus an int64 array `ring_seq[slots]` (-1 = empty).
+The single writer (the RT cycle, inside its one njit call per tick) fills a preallocated row and
+calls `ring_write_k`, which marks the slot invalid, copies the row, then stores the slot's sequence
+number last (a seqlock per slot). Readers (`RingReader`: the publisher, a recorder, ...) never write
+the ring: each keeps its own cursor, copies the slots it has not seen, and keeps only the rows whose
+sequence number was right both before and after the copy. Rows overwritten before they were read
+are counted as overruns, so every cycle is either delivered once, in order, or counted as lost.
+
+The row layout comes from `rt_core.protocol.STATE_FIELDS` (shared with the subscribers); the `T_*`
+constants below are its offsets, for the compiled code that fills rows.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import msgpack
+import numpy as np
+import zmq
+from numba import types
+from numba.extending import intrinsic
+
+from rt_core.jit import njit
+from rt_core.protocol import (
+    DEFAULT_TELEMETRY_ENDPOINT,
+    STATE_FIELDS,
+    STATE_INT_KEYS,
+    STATE_OFFSETS,
+    STATE_WIDTH,
+    TOPIC_STATE,
+    TOPIC_STATUS,
+    SeqTracker,
+    decode_state,
+    decode_status,
+    is_local_endpoint,
+    to_plain,
+)
+
+log = logging.getLogger(__name__)
+
+# --- ring row layout (offsets of rt_core.protocol.STATE_FIELDS) ----------------------------------
+T_T = STATE_OFFSETS["t"]  # s
+T_SEQ = STATE_OFFSETS["seq"]  # written by ring_write_k
+T_MODE = STATE_OFFSETS["mode"]  # protocol MODE_* code
+T_Q1 = STATE_OFFSETS["q"]  # rad, measured
+T_Q2 = T_Q1 + 1
+T_QTRUE1 = STATE_OFFSETS["q_true"]  # rad, NaN when the plant does not know it
+T_QTRUE2 = T_QTRUE1 + 1
+T_QREF1 = STATE_OFFSETS["q_ref"]  # rad
+T_QREF2 = T_QREF1 + 1
+T_DQREF1 = STATE_OFFSETS["dq_ref"]  # rad/s
+T_DQREF2 = T_DQREF1 + 1
+T_DDQREF1 = STATE_OFFSETS["ddq_ref"]  # rad/s^2
+T_DDQREF2 = T_DDQREF1 + 1
+T_QHAT1 = STATE_OFFSETS["q_hat"]  # rad
+T_QHAT2 = T_QHAT1 + 1
+T_DQHAT1 = STATE_OFFSETS["dq_hat"]  # rad/s
+T_DQHAT2 = T_DQHAT1 + 1
+T_DHAT1 = STATE_OFFSETS["d_hat"]  # rad/s^2
+T_DHAT2 = T_DHAT1 + 1
+T_TAU1 = STATE_OFFSETS["tau"]  # N m
+T_TAU2 = T_TAU1 + 1
+T_IREF1 = STATE_OFFSETS["i_ref"]  # A
+T_IREF2 = T_IREF1 + 1
+T_IMEAS1 = STATE_OFFSETS["i_meas"]  # A, NaN when the plant has no current measurement
+T_IMEAS2 = T_IMEAS1 + 1
+T_FX = STATE_OFFSETS["force"]  # N, base frame
+T_FY = T_FX + 1
+T_X = STATE_OFFSETS["x"]  # m, base frame
+T_Y = T_X + 1
+T_XREF = STATE_OFFSETS["x_ref"]  # m
+T_YREF = T_XREF + 1
+T_FAULT = STATE_OFFSETS["fault"]  # fault code, 0 = none
+T_LATE_US = STATE_OFFSETS["late_us"]
+T_PERIOD_US = STATE_OFFSETS["period_us"]
+T_EXEC_US = STATE_OFFSETS["exec_us"]
+T_SIZE = STATE_WIDTH
+
+DEFAULT_SLOTS = 4096  # about 4 s at 1 kHz: the publisher may stall that long without losing samples
+
+
+def new_ring(slots: int = DEFAULT_SLOTS) -> tuple[np.ndarray, np.ndarray]:
+    """An empty ring: `ring` float64[slots, T_SIZE] and `ring_seq` int64[slots] (all -1)."""
+    if slots < 2:
+        raise ValueError("a ring needs at least 2 slots")
+    return np.zeros((slots, T_SIZE)), np.full(slots, -1, dtype=np.int64)
+
+
+def new_row() -> np.ndarray:
+    """The preallocated row the RT cycle fills before each `ring_write_k` (fields it cannot know,
+    such as q_true on hardware, must be set to NaN)."""
+    return np.zeros(T_SIZE)
+
+
+@intrinsic
+def _release_fence(typingctx: Any) -> Any:
+    """An LLVM release fence: stores before it become visible before stores after it, and the
+    compiler may neither reorder them nor drop the slot invalidation as a dead store."""
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        builder.fence("release")
+        return context.get_dummy_value()
+
+    return types.void(), codegen
+
+
+@njit
+def ring_write_k(ring: np.ndarray, ring_seq: np.ndarray, seq: int, row: np.ndarray) -> None:
+    """Publish `row` as cycle `seq` (>= 0, +1 per call): invalidate the slot, copy the row (with
+    T_SEQ set to seq), then commit seq. Never blocks or allocates; a reader seeing the same seq
+    before and after copying a slot got a consistent row."""
+    slot = seq % ring.shape[0]
+    ring_seq[slot] = -1
+    _release_fence()
+    for k in range(ring.shape[1]):
+        ring[slot, k] = row[k]
+    ring[slot, T_SEQ] = seq
+    _release_fence()
+    ring_seq[slot] = seq
+
+
+class RingReader:
+    """One reader's cursor over a ring; several readers may share a ring, each sees every row."""
+
+    def __init__(self, ring: np.ndarray, ring_seq: np.ndarray) -> None:
+        self.ring = ring
+        self.ring_seq = ring_seq
+        self.next_seq = max(0, int(ring_seq.max()) - len(ring_seq) + 1)  # oldest row still held
+        self.lost = 0
+
+    def read(self, max_rows: int) -> tuple[np.ndarray, int]:
+        """Copy up to `max_rows` new rows in seq order; returns (rows, rows lost in this call), lost
+        being rows overwritten by the writer before they could be read."""
+        slots = len(self.ring_seq)
+        head = int(self.ring_seq.max())  # newest committed seq (the slot being written shows -1)
+        if head < self.next_seq:
+            return self.ring[:0].copy(), 0
+        lost = max(0, head - slots + 1 - self.next_seq)
+        start = self.next_seq + lost
+        seqs = np.arange(start, min(head + 1, start + max_rows), dtype=np.int64)
+        idx = seqs % slots
+        before = self.ring_seq[idx]
+        rows = self.ring[idx]
+        after = self.ring_seq[idx]
+        ok = (before == seqs) & (after == seqs) & (rows[:, T_SEQ] == seqs)
+        lost += len(seqs) - int(ok.sum())
+        self.next_seq = int(seqs[-1]) + 1
+        self.lost += lost
+        return rows[ok], lost
+
+
+_SAMPLE_SPEC = tuple((f.key, STATE_OFFSETS[f.key], f.width, f.key in STATE_INT_KEYS) for f in STATE_FIELDS)
+
+
+def rows_to_samples(rows: np.ndarray) -> list[dict[str, Any]]:
+    """Ring rows as "itbot/state" sample maps: floats, ints for seq/mode/fault (-1 if not finite),
+    lists of two floats for vectors. Plain Python types only."""
+    samples = []
+    for r in rows.tolist():
+        sample: dict[str, Any] = {}
+        for key, off, width, is_int in _SAMPLE_SPEC:
+            if width == 1:
+                v = r[off]
+                sample[key] = (int(v) if math.isfinite(v) else -1) if is_int else v
+            else:
+                sample[key] = r[off:off + width]
+        samples.append(sample)
+    return samples
+
+
+class TelemetryPublisher:
+    """Publishes the ring on "itbot/state" (batches, every cycle) and a status map on "itbot/status".
+
+    Sends never block. With `count_drops` (default) the socket is an XPUB with XPUB_NODROP: a batch
+    that does not fit the high-water mark of a subscriber is not sent at all and counted in
+    `dropped_samples` (every subscriber then sees the same seq gap; one stalled subscriber causes
+    gaps for all until it catches up or disconnects). Without it the socket behaves like plain PUB:
+    each subscriber loses its own overflow silently (visible to it as seq gaps, not counted here).
+
+    In the RT process this thread holds the GIL for about 100 us per 20-sample batch (read,
+    convert, pack) and releases it while sending and sleeping.
+    """
+
+    def __init__(self, ring: np.ndarray, ring_seq: np.ndarray,
+                 status_snapshot: Callable[[], dict[str, Any]] | None = None,
+                 endpoint: str = DEFAULT_TELEMETRY_ENDPOINT, *, context: zmq.Context | None = None,
+                 interval: float = 0.005, status_interval: float = 0.1, max_batch: int = 20,
+                 sndhwm: int = 100, sndbuf: int = 256 * 1024, count_drops: bool = True,
+                 allow_remote: bool = False, clock: Callable[[], float] = time.monotonic) -> None:
+        if not allow_remote and not is_local_endpoint(endpoint):
+            raise ValueError(f"refusing to bind {endpoint}: not loopback and there is no authentication "
+                             "yet (pass allow_remote=True to override)")
+        self.reader = RingReader(ring, ring_seq)
+        self.status_snapshot = status_snapshot
+        self.interval = interval
+        self.status_interval = status_interval
+        self.max_batch = max_batch
+        self.clock = clock
+        self._requested_endpoint = endpoint
+        self._sockopts = {zmq.SNDHWM: sndhwm, zmq.SNDBUF: sndbuf, zmq.LINGER: 0, zmq.XPUB_VERBOSE: 1,
+                          zmq.XPUB_NODROP: int(count_drops)}
+        self._context = context
+        self._own_context = context is None
+        self._socket: zmq.Socket | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._next_status = -math.inf
+        self.endpoint: str | None = None
+        self.samples_sent = 0
+        self.batches_sent = 0
+        self.dropped_samples = 0  # not sent: subscriber high-water mark reached (count_drops only)
+        self.status_sent = 0
+        self.status_dropped = 0
+        self.status_errors = 0  # status_snapshot raised or returned something not plain
+        self.subscribe_events = 0
+        self.polls = 0
+
+    @property
+    def overrun_samples(self) -> int:
+        """Rows overwritten in the ring before the publisher read them."""
+        return self.reader.lost
+
+    def stats(self) -> dict[str, int]:
+        """Counters for itbot/status and tests."""
+        return {"samples_sent": self.samples_sent, "batches_sent": self.batches_sent,
+                "dropped_samples": self.dropped_samples, "overrun_samples": self.overrun_samples,
+                "status_sent": self.status_sent, "status_dropped": self.status_dropped,
+                "status_errors": self.status_errors, "subscribe_events": self.subscribe_events,
+                "polls": self.polls}
+
+    def open(self) -> None:
+        """Create and bind the socket (in the caller's thread, so a busy port raises here)."""
+        if self._socket is not None:
+            return
+        if self._context is None:
+            self._context = zmq.Context()
+        sock = self._context.socket(zmq.XPUB)
+        for opt, value in self._sockopts.items():
+            sock.setsockopt(opt, value)
+        try:
+            sock.bind(self._requested_endpoint)
+        except zmq.ZMQError:
+            sock.close()
+            raise
+        self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self._socket = sock
+
+    def start(self) -> None:
+        """Open, then poll every `interval` seconds in a thread until `stop()`."""
+        if self._thread is not None:
+            raise RuntimeError("publisher already started")
+        self.open()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="itbot-telemetry", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the thread, close the socket (and the context if the publisher created it)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                raise RuntimeError("telemetry thread did not stop")
+            self._thread = None
+        if self._socket is not None:
+            self._socket.close(linger=0)
+            self._socket = None
+        if self._own_context and self._context is not None:
+            self._context.term()
+            self._context = None
+
+    def __enter__(self) -> TelemetryPublisher:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def poll_once(self, now: float | None = None) -> int:
+        """Publish every new ring row (in batches of at most `max_batch`) and the status if due;
+        returns the number of samples sent. Only one thread may poll (the publisher's own, once
+        started)."""
+        sock = self._socket
+        if sock is None:
+            raise RuntimeError("publisher not open")
+        self.polls += 1
+        self._drain_subscriptions(sock)
+        sent = 0
+        for _ in range(len(self.reader.ring_seq) // self.max_batch + 2):  # bounded catch-up
+            rows, lost = self.reader.read(self.max_batch)
+            if len(rows) == 0:
+                if lost == 0:
+                    break
+                continue
+            payload = msgpack.packb(rows_to_samples(rows), use_bin_type=True)
+            try:
+                sock.send_multipart([TOPIC_STATE, payload], flags=zmq.NOBLOCK)
+            except zmq.Again:
+                self.dropped_samples += len(rows)
+                continue
+            sent += len(rows)
+            self.batches_sent += 1
+        self.samples_sent += sent
+        now = self.clock() if now is None else now
+        if now >= self._next_status:  # keep the rate without bursts after a stall
+            due = self._next_status + self.status_interval
+            self._next_status = due if due > now else now + self.status_interval
+            self._publish_status(sock, now)
+        return sent
+
+    def _drain_subscriptions(self, sock: zmq.Socket) -> None:
+        """XPUB delivers (un)subscriptions as messages; read them so they never pile up."""
+        while True:
+            try:
+                msg = sock.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            if msg[:1] == b"\x01":
+                self.subscribe_events += 1
+
+    def _publish_status(self, sock: zmq.Socket, now: float) -> None:
+        try:
+            status = to_plain(self.status_snapshot() if self.status_snapshot is not None else {})
+            if not isinstance(status, dict):
+                raise TypeError(f"status_snapshot returned {type(status).__name__}, not a map")
+        except Exception:
+            if self.status_errors == 0:
+                log.exception("status_snapshot failed (logged once, counted in status_errors)")
+            self.status_errors += 1
+            return
+        status.setdefault("t", now)
+        status["telemetry"] = self.stats()
+        try:
+            sock.send_multipart([TOPIC_STATUS, msgpack.packb(status, use_bin_type=True)], flags=zmq.NOBLOCK)
+            self.status_sent += 1
+        except zmq.Again:
+            self.status_dropped += 1
+
+    def _run(self) -> None:
+        errors = 0
+        while not self._stop.wait(self.interval):
+            try:
+                self.poll_once()
+            except zmq.ContextTerminated:
+                return
+            except Exception:  # keep publishing whatever goes wrong in one poll
+                if errors == 0:
+                    log.exception("telemetry poll failed (logged once)")
+                errors += 1
+
+
+class TelemetrySubscriber:
+    """A SUB client for tests and tools: decodes both topics and tracks seq gaps of itbot/state."""
+
+    def __init__(self, endpoint: str = DEFAULT_TELEMETRY_ENDPOINT,
+                 topics: tuple[bytes, ...] = (TOPIC_STATE, TOPIC_STATUS), *,
+                 context: zmq.Context | None = None, rcvhwm: int = 1000, rcvbuf: int | None = None) -> None:
+        self._context = context or zmq.Context.instance()
+        self.socket = self._context.socket(zmq.SUB)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.setsockopt(zmq.RCVHWM, rcvhwm)
+        if rcvbuf is not None:
+            self.socket.setsockopt(zmq.RCVBUF, rcvbuf)
+        for topic in topics:
+            self.socket.setsockopt(zmq.SUBSCRIBE, topic)
+        self.socket.connect(endpoint)
+        self.tracker = SeqTracker()
+
+    def recv(self, timeout_ms: int = 100) -> tuple[bytes, Any] | None:
+        """The next message as (topic, samples list or status map), or None after `timeout_ms`."""
+        if not self.socket.poll(timeout_ms):
+            return None
+        frames = self.socket.recv_multipart()
+        if len(frames) != 2:
+            raise ValueError(f"expected [topic, payload], got {len(frames)} frames")
+        topic, payload = frames
+        if topic == TOPIC_STATE:
+            samples = decode_state(payload)
+            for sample in samples:
+                self.tracker.update(sample["seq"])
+            return topic, samples
+        return topic, decode_status(payload)
+
+    def close(self) -> None:
+        self.socket.close(linger=0)
+
+    def __enter__(self) -> TelemetrySubscriber:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,266 @@
+"""Plant registry and the in-process `virtual` plant."""
+
+import math
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from drivers import available_plants, open_plant
+from rt_core.actuation import pack_actuation, torque_to_current_k
+from rt_core.model import gravity
+from rt_core.params import DEFAULT_PARAMS, with_overrides
+from rt_core.plant import (
+    EFFORT_CURRENT,
+    FAULT_DRIVE,
+    FAULT_NONE,
+    FAULT_REJECTED,
+    SENS_COUNT1,
+    SENS_EFFORT1,
+    SENS_EFFORT_KIND,
+    SENS_FAULT,
+    SENS_FRESH,
+    SENS_FX,
+    SENS_NAMES,
+    SENS_Q1,
+    SENS_SIZE,
+    SENS_STATUS1,
+    SENS_T,
+    SENS_TRUE_DQ1,
+    SENS_TRUE_Q1,
+    STATUS_FAULT,
+    STATUS_OPERATION_ENABLED,
+    PlantError,
+    new_sensors,
+    sensors_dict,
+)
+
+RPC = DEFAULT_PARAMS.joint1.rad_per_count
+FRICTIONLESS = {"coulomb_friction": 0.0, "viscous_friction": 0.0}
+
+
+def params(**robot):
+    return with_overrides(DEFAULT_PARAMS, {"joint1": FRICTIONLESS, "joint2": FRICTIONLESS, "robot": robot})
+
+
+def run(plant, tau, n, sensors=None):
+    s = new_sensors() if sensors is None else sensors
+    tau = np.asarray(tau, dtype=float)
+    for _ in range(n):
+        plant.exchange(tau, s)
+    return s
+
+
+@pytest.fixture
+def plant():
+    p = open_plant("virtual", q0=(0.3, 0.5))  # default params: Coulomb friction stops the small drift
+
+    p.open()
+    yield p
+    p.close()
+
+
+# ---------------------------------------------------------------- registry
+
+
+def test_layout_is_complete():
+    assert len(SENS_NAMES) == SENS_SIZE
+    s = new_sensors()
+    assert s[SENS_FRESH] == 0.0 and s[SENS_FAULT] == FAULT_NONE and math.isnan(s[SENS_Q1])
+    assert set(sensors_dict(s)) == set(SENS_NAMES)
+
+
+def test_registry_lists_kinds():
+    assert {"virtual", "fpga"} <= set(available_plants())
+    with pytest.raises(PlantError, match="valid kinds: .*virtual.*fpga"):
+        open_plant("ethercat")
+
+
+def test_unknown_option_lists_valid_options():
+    with pytest.raises(PlantError) as err:
+        open_plant("virtual", qzero=(0, 0))
+    msg = str(err.value)
+    assert "qzero" in msg and "q0" in msg and "interaction" in msg and "params" in msg
+    with pytest.raises(PlantError, match="budget_s"):
+        open_plant("fpga", budget=1e-3)
+
+
+@pytest.mark.parametrize("name, value", [("q0", "up"), ("q0", (0.0, math.nan)), ("q0", (1, 2, 3)),
+                                         ("interaction", "wrestler"), ("seed", True), ("params", 3)])
+def test_badly_typed_option_lists_valid_options(name, value):
+    with pytest.raises(PlantError, match=f"option {name}=.*valid options"):
+        open_plant("virtual", **{name: value})
+
+
+def test_fpga_option_checks():
+    with pytest.raises(PlantError, match="endpoint"):
+        open_plant("fpga", endpoint="localhost:5557")
+    with pytest.raises(PlantError, match="budget_s"):
+        open_plant("fpga", budget_s=-1.0)
+    with pytest.raises(PlantError, match="spawn"):
+        open_plant("fpga", config=__file__)
+
+
+def test_params_file_option(tmp_path):
+    f = tmp_path / "p.toml"
+    f.write_text("[robot]\nmounting = 'horizontal'\n")
+    assert open_plant("virtual", params=str(f)).params.robot.mounting == "horizontal"
+    f.write_text("[robot]\nm1 = -1.0\n")
+    with pytest.raises(PlantError, match="m1"):
+        open_plant("virtual", params=str(f))
+
+
+# ---------------------------------------------------------------- virtual plant
+
+
+def test_lifecycle():
+    p = open_plant("virtual")
+    s = new_sensors()
+    with pytest.raises(PlantError, match="open"):
+        p.exchange(np.zeros(2), s)
+    with p:
+        p.open()  # idempotent
+        assert p.is_open
+        p.exchange(np.zeros(2), s)
+    assert not p.is_open
+    p.close()  # idempotent
+    with pytest.raises(PlantError, match="closed"):
+        p.open()
+    with pytest.raises(PlantError):
+        p.exchange(np.zeros(2), s)
+
+
+def test_holds_still_with_gravity_compensation(plant):
+    q0 = np.array([0.3, 0.5])
+    tau = gravity(q0, plant.params)
+    s = run(plant, tau, 1000)
+    assert s[SENS_T] == pytest.approx(1.0)
+    assert np.abs(s[SENS_TRUE_Q1:SENS_TRUE_Q1 + 2] - q0).max() < 2e-4
+    assert np.abs(s[SENS_TRUE_DQ1:SENS_TRUE_DQ1 + 2]).max() < 1e-3
+    assert np.abs(s[SENS_Q1:SENS_Q1 + 2] - q0).max() <= RPC
+    # Measured currents are the setpoints the torques ask for (steady state of the PI loop).
+    i_expected = torque_to_current_k(pack_actuation(plant.params), tau[0], tau[1])
+    assert s[SENS_EFFORT1:SENS_EFFORT1 + 2] == pytest.approx(i_expected, rel=1e-3)
+    assert s[SENS_EFFORT_KIND] == EFFORT_CURRENT
+    assert s[SENS_STATUS1] == STATUS_OPERATION_ENABLED and s[SENS_FAULT] == FAULT_NONE
+
+
+def test_falls_without_torque(plant):
+    s = run(plant, [0.0, 0.0], 200)
+    assert s[SENS_TRUE_Q1] > 0.3 + 0.01  # gravity pulls link 1 away from upright (q1 > 0 side)
+
+
+@pytest.mark.parametrize("joint, sign", [(0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)])
+def test_moves_the_right_way(joint, sign):
+    with open_plant("virtual", params=params(mounting="horizontal")) as p:
+        tau = np.zeros(2)
+        tau[joint] = 0.3 * sign
+        s = run(p, tau, 200)
+        assert np.sign(s[SENS_TRUE_DQ1 + joint]) == sign
+        assert np.sign(s[SENS_TRUE_Q1 + joint]) == sign
+        assert np.sign(s[SENS_Q1 + joint]) == sign
+
+
+def test_counts_consistent_with_true_q():
+    with open_plant("virtual", params=params(mounting="horizontal"), q0=(-0.2, 1.0)) as p:
+        s = new_sensors()
+        worst = 0.0
+        for k in range(600):
+            p.exchange(np.array([0.4 * math.sin(k * 0.01), -0.1]), s)
+            true_q = s[SENS_TRUE_Q1:SENS_TRUE_Q1 + 2]
+            counts = s[SENS_COUNT1:SENS_COUNT1 + 2]
+            assert np.all(counts == np.round(counts))
+            assert np.all(np.abs(counts - true_q / RPC) < 1.0)
+            worst = max(worst, np.abs(s[SENS_Q1:SENS_Q1 + 2] - true_q).max())
+        assert worst <= 0.5 * RPC + 1e-12  # mid-count estimate: half a count at most
+        assert abs(s[SENS_TRUE_Q1 + 1] - 1.0) > 0.05  # it did move
+
+
+def test_close_zeroes_torque(plant):
+    run(plant, [2.0, 1.0], 10)
+    assert np.all(plant.current_setpoint != 0.0)
+    plant.close()
+    assert np.all(plant.current_setpoint == 0.0)
+    assert not plant.is_open
+
+
+def test_non_finite_torque_is_refused(plant):
+    s = run(plant, [0.0, 0.0], 3)
+    t = s[SENS_T]
+    plant.exchange(np.array([np.nan, 0.0]), s)
+    assert s[SENS_FRESH] == 0.0 and s[SENS_FAULT] == FAULT_REJECTED and s[SENS_T] == t
+    s = run(plant, [0.0, 0.0], 1, s)
+    assert s[SENS_FRESH] == 1.0 and s[SENS_FAULT] == FAULT_NONE and np.isfinite(s[SENS_TRUE_Q1])
+
+
+def test_disturbance_injection(plant):
+    q0 = np.array([0.3, 0.5])
+    tau = gravity(q0, plant.params)
+    plant.inject_disturbance([0.5, 0.0])
+    s = run(plant, tau, 200)
+    assert s[SENS_TRUE_Q1] > q0[0] + 1e-3
+    plant.inject_disturbance(np.zeros((DEFAULT_PARAMS.timing.substeps, 2)))
+    plant.inject_disturbance(None)
+    with pytest.raises(PlantError, match="shape"):
+        plant.inject_disturbance([1.0, 2.0, 3.0])
+
+
+def test_sensor_fault_injection():
+    with open_plant("virtual", params=params(mounting="horizontal")) as p:
+        tau = np.array([0.3, 0.0])
+        s = run(p, tau, 100)
+        p.inject_sensor_fault("freeze", joint=0)
+        frozen = s[SENS_COUNT1]
+        s = run(p, tau, 100, s)
+        assert s[SENS_COUNT1] == frozen and s[SENS_TRUE_Q1] / RPC > frozen + 5
+        p.inject_sensor_fault("none")
+        s = run(p, tau, 1, s)
+        assert abs(s[SENS_COUNT1] - s[SENS_TRUE_Q1] / RPC) < 1
+
+        p.inject_sensor_fault("jump", joint=1, counts=40)
+        s = run(p, [0.0, 0.0], 1, s)
+        assert s[SENS_COUNT1 + 1] - s[SENS_TRUE_Q1 + 1] / RPC == pytest.approx(40, abs=1)
+
+        p.inject_sensor_fault("nan")
+        s = run(p, [0.0, 0.0], 1, s)
+        assert np.all(np.isnan(s[SENS_Q1:SENS_Q1 + 2])) and np.isfinite(s[SENS_TRUE_Q1])
+
+        p.inject_sensor_fault("none")
+        p.inject_sensor_fault("stale")
+        t_before = s[SENS_T]
+        s = run(p, [0.0, 0.0], 5, s)
+        assert s[SENS_FRESH] == 0.0 and s[SENS_T] == t_before  # old sample left in place
+        p.inject_sensor_fault("none")
+        s = run(p, [0.0, 0.0], 1, s)
+        assert s[SENS_FRESH] == 1.0 and s[SENS_T] == pytest.approx(t_before + 0.006)
+
+        p.inject_sensor_fault("drive_fault")
+        s = run(p, [3.0, 3.0], 5, s)
+        assert s[SENS_FAULT] == FAULT_DRIVE and s[SENS_STATUS1] == STATUS_FAULT
+        assert np.all(p.current_setpoint == 0.0)
+        with pytest.raises(PlantError, match="valid"):
+            p.inject_sensor_fault("smoke")
+        with pytest.raises(PlantError, match="joint"):
+            p.inject_sensor_fault("nan", joint=2)
+
+
+def test_exchange_does_not_allocate(plant):
+    s = new_sensors()
+    tau = gravity([0.3, 0.5], plant.params)
+    run(plant, tau, 50, s)
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    run(plant, tau, 5000, s)
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert grown < 4096
+
+
+def test_interaction_preset_pushes_the_handle():
+    with open_plant("virtual", q0=(0.3, 0.5), interaction="repetitive-task") as p:
+        s = run(p, gravity([0.3, 0.5]), 300)
+        f = s[SENS_FX:SENS_FX + 2]
+        assert np.all(np.isfinite(f)) and np.hypot(*f) > 0.1
+    with open_plant("virtual", q0=(0.3, 0.5)) as p:
+        s = run(p, gravity([0.3, 0.5]), 10)
+        assert np.all(s[SENS_FX:SENS_FX + 2] == 0.0)

@@ -1,0 +1,189 @@
+"""Command server end to end over real ZeroMQ, with a plain pyzmq + msgpack client."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import pytest
+import zmq
+
+from rt_core import protocol as P
+from rt_core.server import HARD_LIMIT_FACTOR, CommandRejected, CommandServer
+
+
+class FakeDaemon:
+    """A handler with the expected mode rules, recording every request it executes."""
+
+    def __init__(self):
+        self.mode = P.MODE_IDLE
+        self.handled = []
+        self.raise_next = None
+        self.result_next = None
+
+    def handle(self, req):
+        self.handled.append(req)
+        if self.raise_next is not None:
+            exc, self.raise_next = self.raise_next, None
+            raise exc
+        if self.result_next is not None:
+            result, self.result_next = self.result_next, None
+            return result
+        if self.mode not in P.COMMANDS[req.cmd].modes:
+            raise CommandRejected(P.INVALID_STATE, f"{req.cmd} not allowed in {P.MODE_NAMES[self.mode]}")
+        if req.cmd == "start" and req.args["task"] != "circle":
+            raise CommandRejected(P.BAD_ARGS, f"unknown task {req.args['task']}")
+        self.mode = {"enable": P.MODE_ENABLED, "disable": P.MODE_IDLE, "start": P.MODE_RUNNING,
+                     "stop": P.MODE_ENABLED, "estop": P.MODE_ESTOP, "reset": P.MODE_IDLE,
+                     }.get(req.cmd, self.mode)
+        return {"mode": P.MODE_NAMES[self.mode], "peer": req.peer, "client": req.client}
+
+
+@pytest.fixture
+def daemon():
+    return FakeDaemon()
+
+
+@pytest.fixture
+def server(daemon):
+    srv = CommandServer(daemon, "tcp://127.0.0.1:*", poll_ms=10)
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture
+def client(server):
+    ctx = zmq.Context()
+    sockets = []
+
+    def new():
+        s = ctx.socket(zmq.REQ)
+        s.setsockopt(zmq.LINGER, 0)
+        s.setsockopt(zmq.RCVTIMEO, 3000)
+        s.connect(server.endpoint)
+        sockets.append(s)
+        return s
+
+    new()
+
+    def call(frame, sock=None):
+        sock = sock or sockets[0]
+        sock.send(frame if isinstance(frame, bytes) else msgpack.packb(frame, use_bin_type=True))
+        return msgpack.unpackb(sock.recv(), raw=False)
+
+    call.new_socket = new
+    yield call
+    for s in sockets:
+        s.close()
+    ctx.term()
+
+
+def test_good_requests_get_ok_replies_with_the_id_echoed(client, daemon):
+    assert client({"cmd": "status", "id": 1}) == {
+        "ok": True, "id": 1, "result": {"mode": "IDLE", "peer": "127.0.0.1", "client": None}}
+    reply = client({"cmd": "enable", "id": 2**64 - 1, "client": "hmi-1"})
+    assert reply["ok"] and reply["id"] == 2**64 - 1 and reply["result"]["client"] == "hmi-1"
+    assert client({"cmd": "start", "args": {"task": "circle", "params": {"r": 0.05}}}) == {
+        "ok": True, "id": None, "result": {"mode": "RUNNING", "peer": "127.0.0.1", "client": None}}
+    assert daemon.mode == P.MODE_RUNNING
+
+
+@pytest.mark.parametrize("frame, code", [
+    (b"\xc1garbage", P.BAD_MSGPACK),
+    (msgpack.packb([1, 2, 3]), P.NOT_A_MAP),
+    ({"cmd": "fly", "id": 3}, P.UNKNOWN_COMMAND),
+    ({"cmd": "status", "id": True}, P.BAD_REQUEST),
+    ({"cmd": "enable", "id": 4, "args": {"force": True}}, P.BAD_ARGS),
+    ({"cmd": "set_gains", "id": 5, "args": {"kp": [math.nan, 10.0]}}, P.BAD_ARGS),
+    ({"cmd": "set_gains", "id": 6, "args": {"kd": [10.0, math.inf]}}, P.BAD_ARGS),
+    ({"cmd": "set_gains", "id": 7, "args": {"kp": [-3.0, 10.0]}}, P.BAD_ARGS),
+    ({"cmd": "set_controller", "id": 8, "args": {"kind": "pid"}}, P.BAD_ARGS),
+    ({"cmd": "start", "id": 9, "args": {"task": b"circle"}}, P.BAD_ARGS),
+])
+def test_bad_requests_get_error_replies_and_never_reach_the_handler(client, daemon, server, frame, code):
+    reply = client(frame)
+    assert reply["ok"] is False and reply["error"]["code"] == code
+    assert isinstance(reply["error"]["message"], str) and reply["error"]["message"]
+    assert reply["id"] == (frame.get("id") if isinstance(frame, dict) and code != P.BAD_REQUEST else None)
+    assert daemon.handled == [] and daemon.mode == P.MODE_IDLE
+    assert server.stats()["by_code"] == {code: 1}
+    assert client({"cmd": "status", "id": 99})["ok"]  # the server keeps serving
+
+
+def test_handler_refusals_keep_their_code_and_leave_state_alone(client, daemon):
+    reply = client({"cmd": "start", "id": 1, "args": {"task": "circle"}})
+    assert reply == {"ok": False, "id": 1, "error": {"code": "INVALID_STATE",
+                                                     "message": "start not allowed in IDLE"}}
+    assert client({"cmd": "enable"})["ok"]
+    reply = client({"cmd": "start", "id": 2, "args": {"task": "square"}})
+    assert reply["error"]["code"] == P.BAD_ARGS and daemon.mode == P.MODE_ENABLED
+
+
+def test_handler_exception_is_an_internal_error_and_the_server_keeps_serving(client, daemon, server):
+    daemon.raise_next = ZeroDivisionError("division by zero")
+    reply = client({"cmd": "status", "id": 11})
+    assert reply["ok"] is False and reply["id"] == 11 and reply["error"]["code"] == P.INTERNAL
+    assert "ZeroDivisionError" in reply["error"]["message"]
+    daemon.result_next = {"not plain": object()}  # unencodable result: also INTERNAL, not a crash
+    assert client({"cmd": "get_config", "id": 12})["error"]["code"] == P.INTERNAL
+    assert client({"cmd": "status", "id": 13}) == {
+        "ok": True, "id": 13, "result": {"mode": "IDLE", "peer": "127.0.0.1", "client": None}}
+    assert server.running and server.stats() == {"requests": 3, "errors": 2, "by_code": {"INTERNAL": 2}}
+
+
+def test_oversized_frame_gets_too_large_reply(client, daemon):
+    params = {"w": [0.5] * 20_000}
+    big = msgpack.packb({"cmd": "start", "id": 5, "args": {"task": "circle", "params": params}})
+    assert P.MAX_REQUEST_BYTES < len(big) < HARD_LIMIT_FACTOR * P.MAX_REQUEST_BYTES
+    reply = client(big)
+    assert reply["ok"] is False and reply["error"]["code"] == P.TOO_LARGE and daemon.handled == []
+
+
+def test_frames_beyond_the_hard_limit_drop_the_peer_but_not_the_server(client, server):
+    huge = client.new_socket()
+    huge.setsockopt(zmq.RCVTIMEO, 300)
+    huge.send(b"\x00" * (HARD_LIMIT_FACTOR * P.MAX_REQUEST_BYTES + 1))
+    with pytest.raises(zmq.Again):
+        huge.recv()
+    assert client({"cmd": "status", "id": 1})["ok"] and server.stats()["requests"] == 1
+
+
+def test_multipart_request_is_a_bad_request(client, daemon):
+    sock = client.new_socket()
+    sock.send_multipart([msgpack.packb({"cmd": "status"}), b"extra"])
+    reply = msgpack.unpackb(sock.recv())
+    assert reply["error"]["code"] == P.BAD_REQUEST and daemon.handled == []
+
+
+def test_protocol_client_helpers_interoperate(client):
+    sock = client.new_socket()
+    sock.send(P.encode_request("status", id=4, client="cli"))
+    reply = P.decode_reply(sock.recv())
+    assert reply.ok and reply.id == 4
+    assert reply.unwrap() == {"mode": "IDLE", "peer": "127.0.0.1", "client": "cli"}
+    sock.send(P.encode_request("reset", id=5))
+    with pytest.raises(P.ProtocolError) as info:
+        P.decode_reply(sock.recv()).unwrap()
+    assert info.value.code == P.INVALID_STATE and info.value.id == 5
+
+
+def test_stop_closes_the_socket_so_the_endpoint_can_be_bound_again(daemon):
+    srv = CommandServer(daemon, "tcp://127.0.0.1:*", poll_ms=10)
+    srv.start()
+    endpoint = srv.endpoint
+    assert srv.running
+    srv.stop()
+    assert not srv.running
+    with CommandServer(daemon, endpoint, poll_ms=10) as again:
+        assert again.endpoint == endpoint and again.running
+
+
+def test_busy_port_raises_in_the_caller(server, daemon):
+    with pytest.raises(zmq.ZMQError):
+        CommandServer(daemon, server.endpoint).start()
+
+
+def test_non_loopback_bind_is_refused_without_explicit_opt_in(daemon):
+    with pytest.raises(ValueError, match="not loopback"):
+        CommandServer(daemon, "tcp://0.0.0.0:5555")
