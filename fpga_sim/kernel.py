@@ -56,7 +56,7 @@ from fpga_sim.drive import (
     X_S1,
 )
 from rt_core.jit import njit
-from rt_core.model import forward_dynamics_k, jacobian_k
+from rt_core.model import forward_dynamics_k, forward_dynamics_sc_k, jacobian_k, jacobian_sc_k
 
 
 @njit
@@ -120,6 +120,17 @@ def sense(D: np.ndarray, X: np.ndarray, meas: np.ndarray) -> None:
 
 
 @njit
+def _rotate_k(s: float, c: float, d: float) -> tuple[float, float]:
+    """sin/cos of (angle + d) from sin/cos of angle, for the tiny d of one substep (|d| < 1e-3 rad
+    at any speed the arm reaches): 5th-order series, error below 1e-17, so the 20 rotations of a
+    period stay at rounding level before the exact recompute at the next period."""
+    d2 = d * d
+    cd = 1.0 - d2 * (0.5 - d2 / 24.0)
+    sd = d * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))
+    return s * cd + c * sd, c * cd - s * sd
+
+
+@njit
 def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, tau_dist: np.ndarray,
                 f_ext: np.ndarray, meas: np.ndarray) -> None:
     """Advance the full emulation one RT period: per substep current loop, electrics, gearbox,
@@ -156,6 +167,8 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     q2 = X[X_Q2]
     dq1 = X[X_DQ1]
     dq2 = X[X_DQ2]
+    # sin/cos of the angles: exact once per period, then rotated by each substep's increment
+    sn1, cs1, sn2, cs2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)
     v1 = v2 = 0.0
     vsat1 = vsat2 = isat1 = isat2 = False
     for n in range(nsub):
@@ -170,15 +183,17 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
         vsat2 |= s2
         tau1 = tpa1 * im1 - bv1 * dq1 - fc1 * dq1 / math.sqrt(dq1 * dq1 + veps2) + tau_dist[n, 0]
         tau2 = tpa2 * im2 - bv2 * dq2 - fc2 * dq2 / math.sqrt(dq2 * dq2 + veps2) + tau_dist[n, 1]
-        if pushed:  # J(q)^T f costs four more trig calls: skip it when nobody touches the handle
-            j11, j12, j21, j22 = jacobian_k(P, q1, q2)
+        if pushed:
+            j11, j12, j21, j22 = jacobian_sc_k(P, sn1, cs1, sn2, cs2)
             tau1 += j11 * fx + j21 * fy
             tau2 += j12 * fx + j22 * fy
-        ddq1, ddq2 = forward_dynamics_k(P, q1, q2, dq1, dq2, tau1, tau2)
+        ddq1, ddq2 = forward_dynamics_sc_k(P, sn1, cs1, sn2, cs2, dq1, dq2, tau1, tau2)
         dq1 += h * ddq1
         dq2 += h * ddq2
         q1 += h * dq1
         q2 += h * dq2
+        sn1, cs1 = _rotate_k(sn1, cs1, h * dq1)
+        sn2, cs2 = _rotate_k(sn2, cs2, h * dq2)
     X[X_Q1] = q1
     X[X_Q2] = q2
     X[X_DQ1] = dq1

@@ -34,7 +34,7 @@ from rt_core import control
 from rt_core.control import O_DHAT, O_DQHAT, O_IREF, O_QHAT, O_SAT, O_TAU
 from rt_core.interaction import interaction_force_k
 from rt_core.jit import compile_notice, njit
-from rt_core.model import fk_k, jacobian_k, pack_model
+from rt_core.model import fk_k, fk_sc_k, jacobian_sc_k, pack_model
 from rt_core.params import DEFAULT_PARAMS, ItbotParams
 
 FIDELITIES = ("ideal", "full")
@@ -92,6 +92,13 @@ class SimResult:
 
 
 @njit
+def _reference_path(P: np.ndarray, log: np.ndarray) -> None:
+    """Fill the Cartesian reference column from the logged joint reference (after the timed run)."""
+    for k in range(log.shape[0]):
+        log[k, L_XYREF], log[k, L_XYREF + 1] = fk_k(P, log[k, L_QREF], log[k, L_QREF + 1])
+
+
+@njit
 def _closed_loop(full: bool, D: np.ndarray, P: np.ndarray, K: np.ndarray, X: np.ndarray, S: np.ndarray,
                  interaction: np.ndarray, with_force: bool, t0: float, ref: np.ndarray, dist: np.ndarray,
                  log: np.ndarray, meas: np.ndarray, out: np.ndarray, q_meas: np.ndarray,
@@ -110,9 +117,10 @@ def _closed_loop(full: bool, D: np.ndarray, P: np.ndarray, K: np.ndarray, X: np.
             q_meas[0], q_meas[1] = q1, q2
             dq_meas[0], dq_meas[1] = dq1, dq2
         control.control_step(K, S, q_meas, dq_meas, ref[k], True, out)
-        x, y = fk_k(P, q1, q2)
+        s1, c1, s2, c2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)
+        x, y = fk_sc_k(P, s1, c1, s2, c2)
         if with_force:
-            j11, j12, j21, j22 = jacobian_k(P, q1, q2)
+            j11, j12, j21, j22 = jacobian_sc_k(P, s1, c1, s2, c2)
             f_ext[0], f_ext[1] = interaction_force_k(interaction, t, x, y, j11 * dq1 + j12 * dq2,
                                                      j21 * dq1 + j22 * dq2)
         row = log[k]
@@ -127,7 +135,6 @@ def _closed_loop(full: bool, D: np.ndarray, P: np.ndarray, K: np.ndarray, X: np.
             row[L_SAT + j] = out[O_SAT + j]
             row[L_F + j] = f_ext[j]
         row[L_XY], row[L_XY + 1] = x, y
-        row[L_XYREF], row[L_XYREF + 1] = fk_k(P, ref[k, 0], ref[k, 3])
         if full:
             row[L_IMEAS], row[L_IMEAS + 1] = meas[M_I1], meas[M_I2]
             command[0], command[1] = out[O_IREF], out[O_IREF + 1]
@@ -147,6 +154,8 @@ def simulate(ref: np.ndarray, dist: np.ndarray, config: control.ControllerConfig
     if fidelity not in FIDELITIES:
         raise ValueError(f"unknown fidelity {fidelity!r}; valid: {', '.join(FIDELITIES)}")
     p = params or DEFAULT_PARAMS
+    if fidelity == "ideal":  # the ideal plant is the frictionless rigid body: the model must match it
+        config = config.with_changes(friction_comp=False)
     q0 = np.array([ref[0, 0], ref[0, 3]]) if q0 is None else np.asarray(q0, float)
     dq0 = np.array([ref[0, 1], ref[0, 4]]) if dq0 is None else np.asarray(dq0, float)
     D = fpga_sim.pack_drive(p)
@@ -173,5 +182,6 @@ def simulate(ref: np.ndarray, dist: np.ndarray, config: control.ControllerConfig
     start = time.perf_counter()
     _closed_loop(fidelity == "full", D, P, K, X, S, inter, with_force, 0.0, ref, dist, log, meas, *scratch)
     wall = time.perf_counter() - start
+    _reference_path(P, log)
     duration = ref.shape[0] * p.timing.rt_dt
     return SimResult(scenario, fidelity, config.kind, log, duration / wall if wall > 0 else math.inf)

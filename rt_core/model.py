@@ -63,57 +63,88 @@ def pack_model(params: ItbotParams | None = None, include_rotor: bool = True) ->
 
 
 # ---------------------------------------------------------------- compiled kernels (no allocation)
+# The *_sc_k kernels take sin/cos of the controller angles (s1 = sin theta1, ...), so that a caller
+# stepping at 50 us can rotate them incrementally instead of calling libm four times per substep;
+# the angle kernels below are thin wrappers. With phi1 = theta1 + pi/2 and phi2 = theta2 + pi:
+# cos phi1 = -s1, sin phi1 = c1, sin phi2 = -s2, cos phi2 = -c2, cos(phi1 + phi2) = sin(theta1 + theta2).
+
+
+@njit
+def fk_sc_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: float) -> tuple[float, float]:
+    """End-effector (x, y) in the base frame (m) from sin/cos of the joint angles."""
+    s12 = s1 * c2 + c1 * s2
+    c12 = c1 * c2 - s1 * s2
+    return (-P[P_L1] * s1 + P[P_L2] * s12, P[P_L1] * c1 - P[P_L2] * c12)
+
+
+@njit
+def jacobian_sc_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: float
+                  ) -> tuple[float, float, float, float]:
+    """d(x, y)/d(theta1, theta2) as (j11, j12, j21, j22) from sin/cos of the joint angles."""
+    s12 = s1 * c2 + c1 * s2
+    c12 = c1 * c2 - s1 * s2
+    l1, l2 = P[P_L1], P[P_L2]
+    return (-l1 * c1 + l2 * c12, l2 * c12, -l1 * s1 + l2 * s12, l2 * s12)
+
+
+@njit
+def mass_sc_k(P: np.ndarray, c2: float) -> tuple[float, float, float]:
+    """Joint-space inertia (m11, m12, m22) from cos(theta2); reflected rotor inertia if packed."""
+    cb = -P[P_B] * c2
+    return (P[P_A] + 2.0 * cb + P[P_JR1], P[P_D] + cb, P[P_D] + P[P_JR2])
+
+
+@njit
+def bias_sc_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: float, dq1: float, dq2: float
+              ) -> tuple[float, float]:
+    """C(q, dq) dq + G(q) from sin/cos of the joint angles."""
+    h = -P[P_B] * s2
+    g12 = P[P_G2] * (s1 * c2 + c1 * s2)
+    return (-h * (2.0 * dq1 * dq2 + dq2 * dq2) - P[P_G1] * s1 + g12, h * dq1 * dq1 + g12)
+
+
+@njit
+def forward_dynamics_sc_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: float, dq1: float,
+                          dq2: float, tau1: float, tau2: float) -> tuple[float, float]:
+    """Joint accelerations M^-1 (tau - C dq - G), by the closed-form 2x2 inverse."""
+    m11, m12, m22 = mass_sc_k(P, c2)
+    b1, b2 = bias_sc_k(P, s1, c1, s2, c2, dq1, dq2)
+    r1 = tau1 - b1
+    r2 = tau2 - b2
+    inv_det = 1.0 / (m11 * m22 - m12 * m12)
+    return ((m22 * r1 - m12 * r2) * inv_det, (m11 * r2 - m12 * r1) * inv_det)
 
 
 @njit
 def fk_k(P: np.ndarray, q1: float, q2: float) -> tuple[float, float]:
     """End-effector (x, y) in the base frame (m)."""
-    phi1 = q1 + HALF_PI
-    phi12 = phi1 + q2 + math.pi
-    return (P[P_L1] * math.cos(phi1) + P[P_L2] * math.cos(phi12),
-            P[P_L1] * math.sin(phi1) + P[P_L2] * math.sin(phi12))
+    return fk_sc_k(P, math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2))
 
 
 @njit
 def jacobian_k(P: np.ndarray, q1: float, q2: float) -> tuple[float, float, float, float]:
     """d(x, y)/d(theta1, theta2) as (j11, j12, j21, j22)."""
-    phi1 = q1 + HALF_PI
-    phi12 = phi1 + q2 + math.pi
-    s1, c1 = math.sin(phi1), math.cos(phi1)
-    s12, c12 = math.sin(phi12), math.cos(phi12)
-    l1, l2 = P[P_L1], P[P_L2]
-    return (-l1 * s1 - l2 * s12, -l2 * s12, l1 * c1 + l2 * c12, l2 * c12)
+    return jacobian_sc_k(P, math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2))
 
 
 @njit
 def mass_k(P: np.ndarray, q2: float) -> tuple[float, float, float]:
     """Joint-space inertia (m11, m12, m22), reflected rotor inertia included if packed."""
-    cb = P[P_B] * math.cos(q2 + math.pi)
-    return (P[P_A] + 2.0 * cb + P[P_JR1], P[P_D] + cb, P[P_D] + P[P_JR2])
+    return mass_sc_k(P, math.cos(q2))
 
 
 @njit
 def bias_k(P: np.ndarray, q1: float, q2: float, dq1: float, dq2: float) -> tuple[float, float]:
     """C(q, dq) dq + G(q): everything in the dynamics that is not M ddq."""
-    phi1 = q1 + HALF_PI
-    phi2 = q2 + math.pi
-    h = P[P_B] * math.sin(phi2)
-    c1 = math.cos(phi1)
-    c12 = math.cos(phi1 + phi2)
-    return (-h * (2.0 * dq1 * dq2 + dq2 * dq2) + P[P_G1] * c1 + P[P_G2] * c12,
-            h * dq1 * dq1 + P[P_G2] * c12)
+    return bias_sc_k(P, math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2), dq1, dq2)
 
 
 @njit
 def forward_dynamics_k(P: np.ndarray, q1: float, q2: float, dq1: float, dq2: float,
                        tau1: float, tau2: float) -> tuple[float, float]:
     """Joint accelerations M^-1 (tau - C dq - G), by the closed-form 2x2 inverse."""
-    m11, m12, m22 = mass_k(P, q2)
-    b1, b2 = bias_k(P, q1, q2, dq1, dq2)
-    r1 = tau1 - b1
-    r2 = tau2 - b2
-    inv_det = 1.0 / (m11 * m22 - m12 * m12)
-    return ((m22 * r1 - m12 * r2) * inv_det, (m11 * r2 - m12 * r1) * inv_det)
+    return forward_dynamics_sc_k(P, math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2), dq1, dq2,
+                                 tau1, tau2)
 
 
 @njit

@@ -10,7 +10,8 @@ sequence number was right both before and after the copy. Rows overwritten befor
 are counted as overruns, so every cycle is either delivered once, in order, or counted as lost.
 
 The row layout comes from `rt_core.protocol.STATE_FIELDS` (shared with the subscribers); the `T_*`
-constants below are its offsets, for the compiled code that fills rows.
+constants below are its offsets, for the compiled code that fills rows. The subscriber side is
+`hmi.telemetry.TelemetrySubscriber`, which imports no numba.
 """
 
 from __future__ import annotations
@@ -37,9 +38,6 @@ from rt_core.protocol import (
     STATE_WIDTH,
     TOPIC_STATE,
     TOPIC_STATUS,
-    SeqTracker,
-    decode_state,
-    decode_status,
     is_local_endpoint,
     to_plain,
 )
@@ -356,44 +354,3 @@ class TelemetryPublisher:
                     log.exception("telemetry poll failed (logged once)")
                 errors += 1
 
-
-class TelemetrySubscriber:
-    """A SUB client for tests and tools: decodes both topics and tracks seq gaps of itbot/state."""
-
-    def __init__(self, endpoint: str = DEFAULT_TELEMETRY_ENDPOINT,
-                 topics: tuple[bytes, ...] = (TOPIC_STATE, TOPIC_STATUS), *,
-                 context: zmq.Context | None = None, rcvhwm: int = 1000, rcvbuf: int | None = None) -> None:
-        self._context = context or zmq.Context.instance()
-        self.socket = self._context.socket(zmq.SUB)
-        self.socket.setsockopt(zmq.LINGER, 0)
-        self.socket.setsockopt(zmq.RCVHWM, rcvhwm)
-        if rcvbuf is not None:
-            self.socket.setsockopt(zmq.RCVBUF, rcvbuf)
-        for topic in topics:
-            self.socket.setsockopt(zmq.SUBSCRIBE, topic)
-        self.socket.connect(endpoint)
-        self.tracker = SeqTracker()
-
-    def recv(self, timeout_ms: int = 100) -> tuple[bytes, Any] | None:
-        """The next message as (topic, samples list or status map), or None after `timeout_ms`."""
-        if not self.socket.poll(timeout_ms):
-            return None
-        frames = self.socket.recv_multipart()
-        if len(frames) != 2:
-            raise ValueError(f"expected [topic, payload], got {len(frames)} frames")
-        topic, payload = frames
-        if topic == TOPIC_STATE:
-            samples = decode_state(payload)
-            for sample in samples:
-                self.tracker.update(sample["seq"])
-            return topic, samples
-        return topic, decode_status(payload)
-
-    def close(self) -> None:
-        self.socket.close(linger=0)
-
-    def __enter__(self) -> TelemetrySubscriber:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

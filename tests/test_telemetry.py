@@ -13,6 +13,7 @@ import pytest
 import zmq
 
 from rt_core import protocol as P
+from hmi.telemetry import TelemetrySubscriber
 from rt_core import telemetry as T
 
 
@@ -38,9 +39,7 @@ def drain(sub, timeout_ms=200):
     """Every state sample the subscriber has (until `timeout_ms` of silence), in arrival order."""
     seqs = []
     while (msg := sub.recv(timeout_ms)) is not None:
-        topic, data = msg
-        if topic == P.TOPIC_STATE:
-            seqs.extend(s["seq"] for s in data)
+        seqs.extend(s["seq"] for s in msg.samples)
     return seqs
 
 
@@ -54,7 +53,7 @@ def ctx():
 def open_pair(ctx, ring, ring_seq, sub_kwargs=None, **pub_kwargs):
     pub = T.TelemetryPublisher(ring, ring_seq, endpoint="tcp://127.0.0.1:*", context=ctx, **pub_kwargs)
     pub.open()
-    sub = T.TelemetrySubscriber(pub.endpoint, (P.TOPIC_STATE,), context=ctx, **(sub_kwargs or {}))
+    sub = TelemetrySubscriber(pub.endpoint, (P.TOPIC_STATE,), context=ctx, **(sub_kwargs or {}))
     wait_for(lambda: pub.subscribe_events >= 1, step=lambda: pub.poll_once())
     return pub, sub
 
@@ -198,7 +197,7 @@ def test_subscriber_that_keeps_up_receives_every_seq_once_in_order(ctx):
     pub = T.TelemetryPublisher(ring, ring_seq, endpoint="tcp://127.0.0.1:*", context=ctx, interval=0.002)
     pub.start()
     try:
-        sub = T.TelemetrySubscriber(pub.endpoint, context=ctx)
+        sub = TelemetrySubscriber(pub.endpoint, context=ctx)
         wait_for(lambda: pub.subscribe_events >= 2)  # both topics
         n = 3000
 
@@ -213,9 +212,9 @@ def test_subscriber_that_keeps_up_receives_every_seq_once_in_order(ctx):
         deadline = time.monotonic() + 20
         while len(seqs) < n and time.monotonic() < deadline:
             msg = sub.recv(100)
-            if msg and msg[0] == P.TOPIC_STATE:
-                assert 1 <= len(msg[1]) <= pub.max_batch
-                seqs.extend(s["seq"] for s in msg[1])
+            if msg and msg.topic == P.TOPIC_STATE:
+                assert 1 <= len(msg.samples) <= pub.max_batch
+                seqs.extend(s["seq"] for s in msg.samples)
             elif msg:
                 statuses += 1
         w.join()

@@ -1,0 +1,274 @@
+"""Typed client for the RT daemon's command endpoint (docs/PROTOCOL.md), plus telemetry and heartbeat.
+
+One method per command; every error reply becomes a `DaemonError` carrying the daemon's code and
+message, and a daemon that does not answer within the timeout becomes `NoDaemonError` (code
+NO_REPLY) instead of a hang. A REQ socket that timed out is stuck in its send/receive lock-step, so
+the client closes it and opens a fresh one before the next request: it never wedges.
+
+Sockets are not thread-safe: use one `Client` per thread (`Heartbeat` opens its own). Imports only
+pyzmq and `rt_core.protocol`, never numba.
+
+    from hmi.client import Client
+
+    with Client.connect("tcp://127.0.0.1:5555", timeout=2.0) as c:
+        c.enable()
+        c.start("simple", move_time=3.0, dwell=1.0)
+        for sample in c.subscribe().samples(idle_timeout=1.0):
+            print(sample["seq"], sample["q"])
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import threading
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import zmq
+
+from rt_core.protocol import (
+    BAD_MESSAGE,
+    DEFAULT_COMMAND_ENDPOINT,
+    DEFAULT_TELEMETRY_ENDPOINT,
+    PROTOCOL_VERSION,
+    TOPIC_STATE,
+    TOPIC_STATUS,
+    ProtocolError,
+    decode_reply,
+    encode_request,
+)
+
+from hmi.telemetry import TelemetrySubscriber
+
+NO_REPLY = "NO_REPLY"  # client side: no reply within the timeout (no daemon, or it is stuck)
+DEFAULT_TIMEOUT = 2.0  # s; a loopback round trip takes about 0.1 ms, the daemon bounds its own waits
+
+
+class DaemonError(Exception):
+    """The daemon answered with an error (`code` from the protocol's error codes), or, client side,
+    did not answer (NO_REPLY) or broke the protocol (BAD_MESSAGE)."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+class NoDaemonError(DaemonError):
+    """No reply within the timeout: the daemon is not running, listens elsewhere, or is stuck."""
+
+    def __init__(self, endpoint: str, timeout: float, cmd: str) -> None:
+        super().__init__(NO_REPLY, f"no reply to '{cmd}' from {endpoint} within {timeout:g} s; is the RT "
+                                   "daemon running there? (start it with: itbot rt --plant virtual)")
+        self.endpoint = endpoint
+
+
+class Client:
+    """Request/reply client; `timeout` (s) bounds every request."""
+
+    def __init__(self, endpoint: str = DEFAULT_COMMAND_ENDPOINT, timeout: float = DEFAULT_TIMEOUT, *,
+                 telemetry_endpoint: str = DEFAULT_TELEMETRY_ENDPOINT, name: str | None = None,
+                 context: zmq.Context | None = None) -> None:
+        if not timeout > 0:
+            raise ValueError(f"timeout must be > 0 s, got {timeout!r}")
+        self.endpoint = endpoint
+        self.telemetry_endpoint = telemetry_endpoint
+        self.timeout = timeout
+        self.name = name or f"hmi-{os.getpid()}"
+        self._context = context or zmq.Context.instance()
+        self._socket: zmq.Socket | None = None
+        self._ids = itertools.count(1)
+        self._lock = threading.Lock()
+
+    @classmethod
+    def connect(cls, endpoint: str = DEFAULT_COMMAND_ENDPOINT, timeout: float = DEFAULT_TIMEOUT,
+                **kwargs: Any) -> Client:
+        """A client whose daemon has answered a heartbeat with our protocol version; raises
+        NoDaemonError or DaemonError(BAD_MESSAGE) otherwise."""
+        client = cls(endpoint, timeout, **kwargs)
+        try:
+            beat = client.heartbeat()
+            if not isinstance(beat, dict) or beat.get("protocol") != PROTOCOL_VERSION:
+                raise DaemonError(BAD_MESSAGE, f"{endpoint} speaks protocol {beat!r}, this client "
+                                               f"{PROTOCOL_VERSION}")
+        except BaseException:
+            client.close()
+            raise
+        return client
+
+    # --- transport -----------------------------------------------------------------------------
+    def _open(self) -> zmq.Socket:
+        if self._socket is None:
+            sock = self._context.socket(zmq.REQ)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.setsockopt(zmq.SNDTIMEO, int(self.timeout * 1000))
+            sock.connect(self.endpoint)
+            self._socket = sock
+        return self._socket
+
+    def _discard_socket(self) -> None:
+        if self._socket is not None:
+            self._socket.close(linger=0)
+            self._socket = None
+
+    def call(self, cmd: str, args: Mapping[str, Any] | None = None, timeout: float | None = None) -> Any:
+        """Send one request and return its result; raises DaemonError / NoDaemonError."""
+        timeout = self.timeout if timeout is None else timeout
+        with self._lock:
+            req_id = next(self._ids)
+            frame = encode_request(cmd, args, id=req_id, client=self.name)
+            sock = self._open()
+            try:
+                sock.send(frame)
+                if not sock.poll(int(timeout * 1000)):
+                    raise NoDaemonError(self.endpoint, timeout, cmd)
+                raw = sock.recv()
+            except (zmq.Again, NoDaemonError) as exc:
+                self._discard_socket()  # REQ would refuse the next send: start afresh
+                if isinstance(exc, NoDaemonError):
+                    raise
+                raise NoDaemonError(self.endpoint, timeout, cmd) from None
+            try:
+                reply = decode_reply(raw)
+            except ProtocolError as exc:
+                self._discard_socket()
+                raise DaemonError(exc.code, exc.message) from None
+            if reply.id != req_id:
+                self._discard_socket()
+                raise DaemonError(BAD_MESSAGE, f"reply id {reply.id!r} does not match request id {req_id}")
+        if not reply.ok:
+            raise DaemonError(reply.code or BAD_MESSAGE, reply.message or "")
+        return reply.result
+
+    def close(self) -> None:
+        with self._lock:
+            self._discard_socket()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- commands (docs/PROTOCOL.md section 3) ------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        """Mode, faults, controller, task and loop statistics."""
+        return self.call("status")
+
+    def get_config(self) -> dict[str, Any]:
+        """Robot parameters, controller configuration, task catalog, endpoints, limits."""
+        return self.call("get_config")
+
+    def heartbeat(self) -> dict[str, Any]:
+        """Liveness check (protocol version, daemon time); will renew the control lease."""
+        return self.call("heartbeat")
+
+    def enable(self) -> dict[str, Any]:
+        return self.call("enable")
+
+    def disable(self) -> dict[str, Any]:
+        return self.call("disable")
+
+    def start(self, task: str, **params: Any) -> dict[str, Any]:
+        """Start `task` with its parameters; the daemon validates them before anything moves."""
+        return self.call("start", {"task": task, "params": params} if params else {"task": task})
+
+    def stop(self) -> dict[str, Any]:
+        return self.call("stop")
+
+    def estop(self, reason: str | None = None) -> dict[str, Any]:
+        """Emergency stop; accepted in every mode."""
+        return self.call("estop", None if reason is None else {"reason": reason})
+
+    def reset(self) -> dict[str, Any]:
+        return self.call("reset")
+
+    def set_gains(self, kp: tuple[float, float] | None = None,
+                  kd: tuple[float, float] | None = None) -> dict[str, Any]:
+        """FBC gains per joint (kp in 1/s^2, kd in 1/s); at least one of them."""
+        args = {k: list(v) for k, v in (("kp", kp), ("kd", kd)) if v is not None}
+        return self.call("set_gains", args)
+
+    def set_controller(self, kind: str, preset: str | None = None,
+                       covariances: str | None = None) -> dict[str, Any]:
+        """"fbc" or "fbc_dfk", optionally with gains/covariances from a preset of rt_core.control."""
+        args = {k: v for k, v in (("kind", kind), ("preset", preset), ("covariances", covariances))
+                if v is not None}
+        return self.call("set_controller", args)
+
+    # --- helpers --------------------------------------------------------------------------------
+    def subscribe(self, topics: tuple[bytes, ...] = (TOPIC_STATE, TOPIC_STATUS),
+                  **kwargs: Any) -> TelemetrySubscriber:
+        """A telemetry subscriber on this daemon's telemetry endpoint."""
+        return TelemetrySubscriber(self.telemetry_endpoint, topics, context=self._context, **kwargs)
+
+    def heartbeat_thread(self, period: float = 0.5, **kwargs: Any) -> Heartbeat:
+        """A started `Heartbeat` towards this daemon (stop it, or use it as a context manager)."""
+        beat = Heartbeat(self.endpoint, period, timeout=self.timeout, context=self._context, **kwargs)
+        beat.start()
+        return beat
+
+
+class Heartbeat:
+    """Background thread sending `heartbeat` every `period` seconds on its own socket, to keep the
+    deadman lease fresh (docs/PROTOCOL.md section 8). Failures are counted, never raised; `on_error`
+    (if given) is called with each DaemonError from the heartbeat thread."""
+
+    def __init__(self, endpoint: str = DEFAULT_COMMAND_ENDPOINT, period: float = 0.5, *,
+                 timeout: float = DEFAULT_TIMEOUT, context: zmq.Context | None = None,
+                 on_error: Callable[[DaemonError], None] | None = None) -> None:
+        if not period > 0:
+            raise ValueError(f"period must be > 0 s, got {period!r}")
+        self.endpoint = endpoint
+        self.period = period
+        self.timeout = min(timeout, max(period, 0.05))  # a late beat is worth less than the next one
+        self._context = context
+        self.on_error = on_error
+        self.beats = 0
+        self.failures = 0
+        self.last_error: DaemonError | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError("heartbeat already started")
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="itbot-hmi-heartbeat", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the thread and wait for it (at most one request timeout plus `timeout`)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(self.timeout + timeout)
+            if self._thread.is_alive():
+                raise RuntimeError("heartbeat thread did not stop")
+            self._thread = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def _run(self) -> None:
+        with Client(self.endpoint, self.timeout, name=f"hmi-heartbeat-{os.getpid()}",
+                    context=self._context) as client:
+            while not self._stop.is_set():
+                try:
+                    client.heartbeat()
+                    self.beats += 1
+                except DaemonError as exc:
+                    self.failures += 1
+                    self.last_error = exc
+                    if self.on_error is not None:
+                        self.on_error(exc)
+                self._stop.wait(self.period)
+
+    def __enter__(self) -> Heartbeat:
+        if self._thread is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -1,0 +1,113 @@
+"""Offline simulator and the `itbot sim` / `itbot reproduce` commands."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from itbot.commands.sim import SCENARIO_NAMES
+from itbot.scenarios import SCENARIOS, paper_disturbance, run_scenario
+from itbot.sim import L_F, L_Q, L_QREF, L_TAU, L_XY, L_XYREF
+from rt_core.model import forward_kinematics
+
+
+def itbot(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "itbot", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=600)
+
+
+def test_cli_scenario_list_matches_the_registry():
+    assert set(SCENARIO_NAMES) == set(SCENARIOS)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--scenario", "paper-s9"], "unknown scenario"),
+    (["--scenario", "paper-s1", "--fidelity", "perfect"], "unknown fidelity"),
+    (["--scenario", "paper-s1", "--duration", "-1"], "--duration"),
+    (["--scenario", "paper-s1", "--duration", "nan"], "--duration"),
+    (["--scenario", "paper-s1", "--duration", "ten"], "invalid float"),
+    (["--scenario", "paper-s1", "--config", "broken.toml"], "not valid TOML"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, args, needle):
+    (tmp_path / "broken.toml").write_text("[robot\n")
+    r = itbot("sim", *args, "--plot", "figs", "--json", cwd=tmp_path)
+    assert r.returncode == 2
+    assert r.stdout == ""
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+    assert not (tmp_path / "figs").exists()
+
+
+def test_json_output_has_the_documented_keys_and_plots(tmp_path):
+    r = itbot("sim", "--scenario", "paper-s3", "--duration", "2", "--json", "--plot", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    for key in ("scenario", "fidelity", "duration_s", "mae_rad", "sde_rad", "max_abs_err_rad", "cart_mae_m",
+                "cart_max_err_m", "rtf"):
+        assert key in d
+    assert d["scenario"] == "paper-s3" and d["fidelity"] == "full" and d["duration_s"] == pytest.approx(2.0)
+    assert len(d["mae_rad"]) == 2 and all(math.isfinite(v) and v >= 0 for v in d["mae_rad"])
+    assert d["rtf"] > 1.0
+    for f in d["plots"]:
+        assert (tmp_path / f.split("/")[-1]).stat().st_size > 20_000  # a real figure, not an empty canvas
+
+
+@pytest.fixture(scope="module")
+def paper_runs():
+    return {(name, fid): run_scenario(name, fid, duration=6.0)[0]
+            for name in ("paper-s1", "paper-s2", "paper-s3") for fid in ("ideal", "full")}
+
+
+def test_disturbance_compensation_beats_plain_fbc_by_far(paper_runs):
+    for fid in ("ideal", "full"):
+        s2 = np.array(paper_runs["paper-s2", fid].metrics()["mae_rad"])
+        s3 = np.array(paper_runs["paper-s3", fid].metrics()["mae_rad"])
+        assert np.all(s2 / s3 >= 10.0), (fid, s2, s3)
+
+
+def test_hall_quantization_is_what_separates_full_from_ideal(paper_runs):
+    """Without disturbance, ideal FBC (exact state) tracks to well under a hall count; full fidelity
+    sees counts of 1.309 mrad and stays within a few counts."""
+    ideal = paper_runs["paper-s1", "ideal"].metrics()
+    full = paper_runs["paper-s1", "full"].metrics()
+    assert max(ideal["mae_rad"]) < 2e-4
+    assert max(full["mae_rad"]) < 3 * 1.309e-3
+    assert max(full["max_abs_err_rad"]) > max(ideal["max_abs_err_rad"])
+
+
+def test_logged_cartesian_columns_are_the_forward_kinematics(paper_runs):
+    r = paper_runs["paper-s3", "full"]
+    for k in (0, 1234, 5999):
+        np.testing.assert_allclose(r.log[k, L_XY:L_XY + 2], forward_kinematics(r.log[k, L_Q:L_Q + 2]),
+                                   atol=1e-12)
+        np.testing.assert_allclose(r.log[k, L_XYREF:L_XYREF + 2],
+                                   forward_kinematics(r.log[k, L_QREF:L_QREF + 2]), atol=1e-12)
+
+
+def test_paper_disturbance_drives_the_plant_with_the_opposite_sign_of_xi():
+    t = np.array([math.pi / 2])
+    np.testing.assert_allclose(paper_disturbance(t)[0], [-(4.0 + 0.5 * math.sin(100 * math.pi ** 2)),
+                                                          -(math.cos(1.5 * math.pi) + 0.5 * math.sin(
+                                                              100 * math.pi ** 2))])
+
+
+def test_simple_task_feels_the_patient_and_stays_accurate():
+    r, traj = run_scenario("simple-task", "full")
+    m = r.metrics()
+    force = np.linalg.norm(r.col(L_F), axis=1)
+    assert force.max() > 0.5  # the interaction model really pushes
+    assert max(m["max_abs_err_deg"]) < 0.5 and m["cart_max_err_m"] < 2e-3
+    assert np.abs(r.col(L_TAU)).max() > 0.0
+    assert not traj.limits_lifted and not r.notes
+
+
+def test_reproduce_writes_the_table_and_figures(tmp_path):
+    r = itbot("reproduce", "--out", str(tmp_path), "--duration", "2")
+    assert r.returncode == 0, r.stderr
+    table = (tmp_path / "table.md").read_text()
+    assert "paper (Simulink) | 0.0561 | 0.0559" in table
+    assert table.count("| ours, full |") == 4 + 1 and "MAE ratio" in table
+    assert len(list(tmp_path.glob("*.png"))) == 8
