@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from rt_core import dfk
 from rt_core.actuation import A_TAUMAX1, pack_actuation
 from rt_core.control import (
+    FRICTION_EPS,
     K_AD,
     K_BD,
     K_KP,
@@ -33,7 +34,6 @@ from rt_core.control import (
     S_VT,
     ControllerConfig,
     ControllerConfigError,
-    FRICTION_EPS,
     control_step,
     new_controller_state,
     pack_controller,

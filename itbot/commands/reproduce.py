@@ -31,13 +31,13 @@ def table(results: dict) -> str:
         for fidelity in ("ideal", "full"):
             m = results[name, fidelity]
             (a, b), (c, d) = m["mae_rad"], m["sde_rad"]
-            lines.append(f"| {name} | ours, {fidelity} | {a:.4f} | {b:.4f} | {c:.4f} | {d:.4f} |")
+            lines.append(f"| {name} | ours, {fidelity} | {a:.5f} | {b:.5f} | {c:.5f} | {d:.5f} |")
     lines += ["", "| MAE ratio S2 / S3 | J1 | J2 |", "|---|---|---|"]
     p2, p3 = PAPER_TABLE3["paper-s2"], PAPER_TABLE3["paper-s3"]
     lines.append(f"| paper | {p2[0] / p3[0]:.1f} | {p2[1] / p3[1]:.1f} |")
     for fidelity in ("ideal", "full"):
         s2, s3 = results["paper-s2", fidelity]["mae_rad"], results["paper-s3", fidelity]["mae_rad"]
-        lines.append(f"| ours, {fidelity} | {s2[0] / s3[0]:.1f} | {s2[1] / s3[1]:.1f} |")
+        lines.append(f"| ours, {fidelity} | {s2[0] / s3[0]:.0f} | {s2[1] / s3[1]:.0f} |")
     return "\n".join(lines) + "\n"
 
 
