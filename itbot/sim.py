@@ -30,6 +30,7 @@ from fpga_sim.drive import (
     M_Q1,
     M_Q2,
 )
+from hmi.metrics import tracking_metrics
 from rt_core import control
 from rt_core.control import O_DHAT, O_DQHAT, O_IREF, O_QHAT, O_SAT, O_TAU
 from rt_core.interaction import interaction_force_k
@@ -74,21 +75,14 @@ class SimResult:
         return self.log[:, start:start + 2]
 
     def metrics(self) -> dict:
-        """MAE, SDE (paper section 5.2), max |e| per joint, Cartesian MAE and max (m)."""
-        e = np.abs(self.col(L_QREF) - self.col(L_Q))
-        mae = e.mean(axis=0)
-        sde = np.sqrt(((e - mae) ** 2).mean(axis=0))
-        ec = np.linalg.norm(self.col(L_XYREF) - self.col(L_XY), axis=1)
-        return {
-            "mae_rad": mae.tolist(),
-            "sde_rad": sde.tolist(),
-            "max_abs_err_rad": e.max(axis=0).tolist(),
-            "max_abs_err_deg": np.degrees(e.max(axis=0)).tolist(),
-            "cart_mae_m": float(ec.mean()),
-            "cart_max_err_m": float(ec.max()),
-            "max_abs_tau_nm": np.abs(self.col(L_TAU)).max(axis=0).tolist(),
-            "saturated_cycles": self.col(L_SAT).sum(axis=0).astype(int).tolist(),
-        }
+        """hmi.metrics.tracking_metrics of the true state (MAE, SDE, max per joint; Cartesian), plus
+        the keys `itbot sim --json` documents in metres, torque peaks and saturated cycles."""
+        m = tracking_metrics(self.col(L_Q), self.col(L_QREF), self.col(L_XY), self.col(L_XYREF))
+        m["cart_mae_m"] = m["cart_mae_mm"] / 1e3
+        m["cart_max_err_m"] = m["cart_max_err_mm"] / 1e3
+        m["max_abs_tau_nm"] = np.abs(self.col(L_TAU)).max(axis=0).tolist()
+        m["saturated_cycles"] = self.col(L_SAT).sum(axis=0).astype(int).tolist()
+        return m
 
 
 @njit

@@ -76,12 +76,9 @@ def run(args: argparse.Namespace) -> int:
           f"{summary['controller']}  {summary['duration_s']:.3f} s simulated at {result.rtf:.0f}x real time")
     for note in result.notes:
         print(f"note: {note}")
-    print(f"{'':18}{'joint 1':>12}{'joint 2':>12}")
-    for key, scale, unit in (("mae_rad", 1, "rad"), ("sde_rad", 1, "rad"), ("max_abs_err_rad", 1, "rad"),
-                             ("max_abs_err_deg", 1, "deg"), ("max_abs_tau_nm", 1, "N m")):
-        a, b = m[key]
-        print(f"{key:18}{a * scale:12.6f}{b * scale:12.6f}  {unit}")
-    print(f"cartesian error   mean {1e3 * m['cart_mae_m']:.4f} mm   max {1e3 * m['cart_max_err_m']:.4f} mm")
+    from hmi.metrics import format_table
+
+    print(format_table(m))
     for f in summary.get("plots", []):
         print(f"wrote {f}", file=sys.stderr)
     return 0
