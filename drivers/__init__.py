@@ -16,6 +16,7 @@ from rt_core.plant import Plant, PlantError
 PLANTS: dict[str, tuple[str, str]] = {
     "virtual": ("drivers.virtual", "VirtualPlant"),
     "fpga": ("drivers.fpga", "FpgaProcessPlant"),
+    "can": ("drivers.can.plant", "CanPlant"),
 }
 
 

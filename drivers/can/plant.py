@@ -1,0 +1,602 @@
+"""`can`: CiA 402 drives in cyclic synchronous torque mode, set up with canopen, cycled on raw python-can.
+
+open(): python-can bus, our heartbeat (send_periodic), then canopen (notifier running) for what
+may block: NMT pre-operational, identity checks (0x1000, 0x6502, 0x6076), CST mode 0x6060 = 10,
+0x60C2 / 0x1006 / 0x1005, PDO mapping and SYNC transmission types, heartbeat 0x1017 / 0x1016.
+Then the notifier is stopped and everything is raw frames on the same bus: NMT start, and the CiA
+402 enable sequence carried by the cyclic RPDO controlword (shutdown, switch on, enable; fault
+reset on a 0 -> 0x80 edge), one SYNC per step.
+
+exchange(): drain what arrived since the last cycle (late TPDOs are stale, EMCY, heartbeats,
+error frames), send one RPDO per joint (controlword, target torque per-mille of 0x6076) and the
+SYNC, then wait for the TPDOs up to `exchange_budget_s` and convert them to joint units. Every
+fault (statusword, EMCY, heartbeat lost or NMT state, TPDO missing N cycles, bus-off or error
+frames, send failure) is latched as a `CanFault`, reported as SENS_FAULT = FAULT_DRIVE, and from
+then on the RPDOs carry quick stop with zero torque.
+
+close(): quick stop, disable voltage, NMT pre-operational, bus shut down; idempotent, registered
+with atexit, and also run when open() fails half-way.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import logging
+import math
+import struct
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import canopen
+import numpy as np
+from canopen.emcy import EmcyError
+
+from drivers import Option, check_bool, check_optional_path, check_params, check_vec2
+from drivers.can import cia402 as c4
+from drivers.can.config import (
+    CanConfig,
+    CanConfigError,
+    load_can_config,
+)
+from rt_core.params import DEFAULT_PARAMS, ItbotParams
+from rt_core.plant import (
+    EFFORT_TORQUE,
+    FAULT_DRIVE,
+    FAULT_NONE,
+    FAULT_REJECTED,
+    SENS_COUNT1,
+    SENS_EFFORT1,
+    SENS_EFFORT_KIND,
+    SENS_FAULT,
+    SENS_FRESH,
+    SENS_FX,
+    SENS_FY,
+    SENS_Q1,
+    SENS_STATUS1,
+    SENS_T,
+    SENS_TRUE_Q1,
+    Plant,
+    PlantError,
+)
+
+log = logging.getLogger(__name__)
+
+# CanFault.code values (stats()["fault_code"]); all are SENS_FAULT = FAULT_DRIVE for the RT loop.
+CAN_FAULT_DRIVE = 1  # statusword fault bit
+CAN_FAULT_EMCY = 2  # emergency message with an error code
+CAN_FAULT_HEARTBEAT = 3  # a drive's heartbeat missing for heartbeat_timeout_ms
+CAN_FAULT_NMT = 4  # a heartbeat says the drive left OPERATIONAL (boot-up = it restarted)
+CAN_FAULT_TPDO_MISSING = 5  # a joint's TPDO missing for tpdo_missing_limit cycles in a row
+CAN_FAULT_BUS_OFF = 6
+CAN_FAULT_BUS_ERROR = 7  # error frames in error_frame_limit cycles in a row, or a send failed
+CAN_FAULT_STATE = 8  # the drive left OPERATION ENABLED (or CST) without a fault bit
+FAULT_NAMES = {
+    CAN_FAULT_DRIVE: "drive fault", CAN_FAULT_EMCY: "emergency", CAN_FAULT_HEARTBEAT: "heartbeat lost",
+    CAN_FAULT_NMT: "NMT state", CAN_FAULT_TPDO_MISSING: "TPDO missing", CAN_FAULT_BUS_OFF: "bus off",
+    CAN_FAULT_BUS_ERROR: "bus error", CAN_FAULT_STATE: "drive state"}
+
+_RPDO = struct.Struct("<Hh")  # controlword, target torque
+_TPDO = struct.Struct("<Hih")  # statusword, position actual, torque actual
+_TPDO2 = struct.Struct("<ib")  # velocity actual, modes of operation display
+_EMCY = struct.Struct("<HB")
+_CLOSE_CYCLES = 20  # per close step: quick stop, then disable voltage
+_MODE_RETRIES = 10
+
+
+@dataclass(frozen=True)
+class CanFault:
+    """What went wrong, where, and when (seconds since open)."""
+
+    code: int
+    joint: int | None  # 0 or 1; None for the bus
+    node: int | None
+    message: str
+    time_s: float
+    emcy_code: int | None = None
+
+    @property
+    def name(self) -> str:
+        return FAULT_NAMES[self.code]
+
+
+def _check_config(value: Any) -> CanConfig | str | None:
+    """None (defaults), a CanConfig, or a TOML file (read when the plant is built)."""
+    return value if isinstance(value, CanConfig) else check_optional_path(value)
+
+
+def _check_name(value: Any) -> str | None:
+    if value is not None and (not isinstance(value, str) or not value):
+        raise TypeError("expected a non-empty name or None")
+    return value
+
+
+def _check_bitrate(value: Any) -> int | None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+        raise TypeError("expected an integer bit rate (e.g. 1000000) or None")
+    return value
+
+
+class CanPlant(Plant):
+    """Both joints on CiA 402 drives over CAN (see the module docstring). One RT loop, not thread-safe."""
+
+    kind = "can"
+    OPTIONS = {
+        "config": Option(None, "CanConfig or TOML file of its keys, [joint1]/[joint2] tables (docs/CAN.md)",
+                         _check_config),
+        "interface": Option(None, "python-can interface: virtual, socketcan, pcan, ... (None: the config's)",
+                            _check_name),
+        "channel": Option(None, "CAN channel: can0, PCAN_USBBUS1, any name on virtual (None: the config's)",
+                          _check_name),
+        "bitrate": Option(None, "bit rate in bit/s (None: the config's, default 1000000)", _check_bitrate),
+        "virtual_drive": Option(False, "start simulated CiA 402 drives (fpga_sim physics) on the same bus",
+                                check_bool),
+        "params": Option(None, "ItbotParams or TOML overrides: default drive scaling, virtual drive physics",
+                         check_params),
+        "q0": Option((0.0, 0.0), "initial joint angles of the virtual drive's robot (rad)", check_vec2),
+    }
+
+    def __init__(self, config: CanConfig | str | None = None, interface: str | None = None,
+                 channel: str | None = None, bitrate: int | None = None, virtual_drive: bool = False,
+                 params: ItbotParams | None = None, q0: tuple[float, float] = (0.0, 0.0)) -> None:
+        super().__init__()
+        self.params = params or DEFAULT_PARAMS
+        overrides = {k: v for k, v in (("interface", interface), ("channel", channel), ("bitrate", bitrate))
+                     if v is not None}
+        try:
+            base = config if isinstance(config, CanConfig) else load_can_config(config, self.params)
+            self.config: CanConfig = base.with_changes(**overrides)
+        except CanConfigError as exc:
+            raise PlantError(f"can plant: {exc}") from None
+        if abs(self.config.period_s - self.params.timing.rt_dt) > 1e-12:
+            raise PlantError(f"can plant: period_s = {self.config.period_s:g} differs from the RT period "
+                             f"[timing] rt_dt = {self.params.timing.rt_dt:g}; one SYNC per RT cycle needs "
+                             "both equal")
+        self._virtual_drive = virtual_drive
+        self._q0 = q0
+        self.virtual_drives = None  # drivers.can.virtual_drive.VirtualDrives when virtual_drive=True
+        self.fault: CanFault | None = None  # the first fault since open / reenable (latched)
+        self.faults: deque[CanFault] = deque(maxlen=64)  # every fault seen, newest last
+        self.emcy_log: deque[tuple[int, EmcyError]] = deque(maxlen=64)  # (joint, EMCY) as received
+        self.velocity_actual = np.full(2, math.nan)  # joint rad/s from 0x606C (velocity_tpdo only)
+        self._bus: can.BusABC | None = None
+        self._network: canopen.Network | None = None
+        self._nodes: list[canopen.RemoteNode] = []
+        self._heartbeat_task: Any = None  # python-can periodic send (kernel BCM on socketcan)
+        self._beat = can.Message(arbitration_id=c4.HEARTBEAT_BASE + self.config.master_node_id,
+                                 data=[c4.HB_OPERATIONAL], is_extended_id=False)
+        self._next_beat = math.inf  # the cycle also sends our heartbeat when due (see _cycle)
+        self._operational = False  # NMT start sent: close() must quick stop and disable
+        self._running = False  # enabled: supervision latches faults
+        cfg = self.config
+        joints = cfg.joints
+        self._nm_per_permille = [j.nm_per_permille for j in joints]
+        self._permille_per_nm = [1.0 / j.nm_per_permille for j in joints]
+        self._max_permille = [j.max_permille for j in joints]
+        self._rad_per_inc = [j.rad_per_increment for j in joints]
+        self._offset = [j.offset_rad for j in joints]
+        self._rad_s_per_rpm = [j.rad_s_per_rpm for j in joints]
+        self._budget = cfg.exchange_budget_s
+        # Preallocated frames and receive tables. TPDO slots: 0, 1 = TPDO1 of each joint; 2, 3 = TPDO2.
+        self._rpdo_msgs = [can.Message(arbitration_id=j.rpdo_cob_id, data=bytearray(_RPDO.size),
+                                       is_extended_id=False) for j in joints]
+        self._sync_msg = can.Message(arbitration_id=cfg.sync_cob_id, data=b"", is_extended_id=False)
+        slots = [(j.tpdo_cob_id, _TPDO) for j in joints]
+        if cfg.velocity_tpdo:
+            slots += [(j.tpdo2_cob_id, _TPDO2) for j in joints]
+        self._slot_of = {cob: i for i, (cob, _) in enumerate(slots)}
+        self._slot_struct = [s for _, s in slots]
+        self._raw: list[tuple[int, ...]] = [s.unpack(bytes(s.size)) for s in self._slot_struct]
+        self._got = [False] * len(slots)
+        self._pending = 0
+        self._heartbeat_of = {c4.HEARTBEAT_BASE + j.node_id: k for k, j in enumerate(joints)}
+        self._emcy_of = {c4.EMCY_BASE + j.node_id: k for k, j in enumerate(joints)}
+        self._hb_seen = [0.0, 0.0]
+        self._missing = [0, 0]
+        self._errors_this_cycle = 0
+        self._error_cycles = 0
+        self._cw_enable = [c4.CW_ENABLE_OPERATION] * 2
+        self._cw_stop = [c4.CW_QUICK_STOP] * 2
+        self._zero = [0, 0]
+        self._permille = [0, 0]
+        self._t_open = 0.0
+        self._t_sync = 0.0
+        self._counts = dict.fromkeys(("exchanges", "fresh", "timeouts", "stale", "bad_frames", "error_frames",
+                                      "emcy", "rejected", "send_errors"), 0)
+
+    # ------------------------------------------------------------------ open
+    def _open(self) -> None:
+        cfg = self.config
+        try:
+            if self._virtual_drive:
+                from drivers.can.virtual_drive import VirtualDrives  # loads numba: only when asked for
+
+                self.virtual_drives = VirtualDrives([j.node_id for j in cfg.joints], self.params, self._q0,
+                                                    interface=cfg.interface, channel=cfg.channel,
+                                                    bitrate=cfg.bitrate)
+                self.virtual_drives.start_thread()
+            try:
+                self._bus = can.Bus(interface=cfg.interface, channel=cfg.channel, bitrate=cfg.bitrate)
+            except (can.CanError, OSError, ValueError, ImportError) as exc:
+                raise PlantError(f"can plant: cannot open {cfg.interface} channel {cfg.channel!r} at "
+                                 f"{cfg.bitrate} bit/s: {exc}") from None
+            self._t_open = time.perf_counter()
+            if cfg.master_heartbeat_ms:
+                self._heartbeat_task = self._bus.send_periodic(self._beat, cfg.master_heartbeat_ms / 1000.0)
+                self._next_beat = 0.0
+            self._configure()
+            if self.virtual_drives is not None:
+                self.virtual_drives.stop_thread()  # from now on lockstep: service() after each SYNC
+            for node in self._nodes:
+                node.nmt.state = "OPERATIONAL"
+            self._operational = True
+            self._enable()
+            atexit.register(self.close)
+        except BaseException:
+            self._release()
+            raise
+
+    def _who(self, k: int) -> str:
+        return f"joint{k + 1} (node {self.config.joints[k].node_id})"
+
+    def _sdo(self, k: int, index: int, sub: int | None = None, value: int | None = None) -> int:
+        """One SDO read (value None) or write, with a PlantError naming the drive and object."""
+        var = self._nodes[k].sdo[index] if sub is None else self._nodes[k].sdo[index][sub]
+        try:
+            if value is None:
+                return var.raw
+            var.raw = value
+            return value
+        except canopen.SdoCommunicationError as exc:
+            cfg = self.config
+            raise PlantError(f"can plant: no SDO answer from {self._who(k)} for 0x{index:04X} on "
+                             f"{cfg.interface} channel {cfg.channel!r} at {cfg.bitrate} bit/s ({exc}): check "
+                             "power, wiring, termination, node id and bit rate (no drives on a virtual bus: "
+                             "virtual_drive=True)") from None
+        except canopen.SdoAbortedError as exc:
+            what = "read" if value is None else f"write of {value}"
+            raise PlantError(f"can plant: {self._who(k)} refused the SDO {what} to 0x{index:04X}"
+                             f"{'' if sub is None else f':{sub}'}: {exc}") from None
+
+    def _configure(self) -> None:
+        """The SDO part of the setup, with canopen (blocking calls, before any cycle)."""
+        cfg = self.config
+        network = canopen.Network(self._bus)
+        network.NOTIFIER_CYCLE = 0.02  # so that stopping the notifier takes at most 20 ms
+        self._network = network
+        self._nodes = [network.add_node(j.node_id, str(c4.EDS_PATH)) for j in cfg.joints]
+        network.connect()
+        for node in self._nodes:
+            node.sdo.RESPONSE_TIMEOUT = cfg.sdo_timeout_s
+            node.nmt.state = "PRE-OPERATIONAL"
+        for k, j in enumerate(cfg.joints):
+            device = self._sdo(k, c4.OD_DEVICE_TYPE)
+            if device & 0xFFFF != c4.DEVICE_PROFILE_402:
+                raise PlantError(f"can plant: {self._who(k)} is not a CiA 402 drive "
+                                 f"(device type 0x{device:08X})")
+            modes = self._sdo(k, c4.OD_SUPPORTED_MODES)
+            if not modes & c4.SUPPORTED_MODE_CST:
+                raise PlantError(f"can plant: {self._who(k)} does not support cyclic synchronous torque "
+                                 f"(0x6502 = 0x{modes:08X})")
+            rated = self._sdo(k, c4.OD_RATED_TORQUE)
+            if rated != j.rated_torque_mnm:
+                raise PlantError(f"can plant: {self._who(k)} reports motor rated torque 0x6076 = {rated} "
+                                 f"mN m but [joint{k + 1}] rated_torque_mnm = {j.rated_torque_mnm}: torques "
+                                 "would be scaled wrong; fix the configuration or the drive's motor data")
+            self._sdo(k, c4.OD_MODES, value=c4.MODE_CST)
+            for _ in range(_MODE_RETRIES):
+                if self._sdo(k, c4.OD_MODES_DISPLAY) == c4.MODE_CST:
+                    break
+                time.sleep(0.01)
+            else:
+                raise PlantError(f"can plant: {self._who(k)} does not enter CST mode (0x6061 != 10)")
+            value, index = c4.interpolation_period(cfg.period_s)
+            self._sdo(k, c4.OD_INTERPOLATION_PERIOD, 1, value)
+            self._sdo(k, c4.OD_INTERPOLATION_PERIOD, 2, index)
+            self._sdo(k, c4.OD_CYCLE_PERIOD, value=round(cfg.period_s * 1e6))
+            self._sdo(k, c4.OD_SYNC_COB_ID, value=cfg.sync_cob_id)
+            if j.max_torque_nm is not None:
+                self._sdo(k, c4.OD_MAX_TORQUE, value=j.max_permille)
+            self._map_pdos(k)
+            self._sdo(k, c4.OD_PRODUCER_HEARTBEAT, value=cfg.drive_heartbeat_ms)
+            consumer = (cfg.master_node_id << 16) | cfg.drive_consumer_ms if cfg.drive_consumer_ms else 0
+            self._sdo(k, c4.OD_CONSUMER_HEARTBEAT, 1, consumer)
+        network.notifier.stop()  # the cycle reads the bus itself from here on
+
+    def _map_pdos(self, k: int) -> None:
+        """RPDO1 = controlword + target torque, TPDO1 = statusword + position + torque actual
+        (+ TPDO2 = velocity actual + mode display), all transmission type 1 (every SYNC); every
+        other PDO disabled so nothing unplanned loads the bus."""
+        node, j, cfg = self._nodes[k], self.config.joints[k], self.config
+        wanted = {("rx", 1): (j.rpdo_cob_id, (c4.OD_CONTROLWORD, c4.OD_TARGET_TORQUE)),
+                  ("tx", 1): (j.tpdo_cob_id, (c4.OD_STATUSWORD, c4.OD_POSITION_ACTUAL, c4.OD_TORQUE_ACTUAL))}
+        if cfg.velocity_tpdo:
+            wanted[("tx", 2)] = (j.tpdo2_cob_id, (c4.OD_VELOCITY_ACTUAL, c4.OD_MODES_DISPLAY))
+        for direction, pdos in (("rx", node.rpdo), ("tx", node.tpdo)):
+            for n, pdo in pdos.map.items():
+                cob, objects = wanted.get((direction, n), (pdo.predefined_cob_id, ()))
+                pdo.clear()
+                for index in objects:
+                    pdo.add_variable(index)
+                pdo.cob_id = cob
+                pdo.enabled = bool(objects)
+                pdo.trans_type = 1 if objects else None
+                pdo.rtr_allowed = False
+                try:
+                    pdo.save()
+                except canopen.SdoAbortedError as exc:
+                    if objects or exc.code != 0x06020000:  # an unused PDO the drive lacks is fine
+                        raise PlantError(f"can plant: {self._who(k)} refused the PDO mapping of "
+                                         f"0x{pdo.map_array.od.index:04X}: {exc}") from None
+                except canopen.SdoCommunicationError as exc:
+                    raise PlantError(f"can plant: {self._who(k)} stopped answering while mapping PDOs: "
+                                     f"{exc}") from None
+
+    def _enable(self) -> None:
+        """CiA 402 state machine to OPERATION ENABLED on every drive, over the cyclic RPDOs."""
+        cfg = self.config
+        self._running = False
+        controlwords = [c4.CW_DISABLE_VOLTAGE] * 2
+        deadline = time.perf_counter() + cfg.enable_timeout_s
+        words: list[int | None] = [None, None]
+        while True:
+            start = time.perf_counter()
+            if self._cycle(controlwords, self._zero, start + self._budget):
+                words = [self._raw[k][0] for k in (0, 1)]
+                if all(c4.state_of(w) == c4.OPERATION_ENABLED for w in words):
+                    break
+                controlwords = [c4.next_controlword(w, cw) for w, cw in zip(words, controlwords, strict=True)]
+            if time.perf_counter() > deadline:
+                states = ", ".join(f"{self._who(k)}: "
+                                   + ("no TPDO" if w is None else f"{c4.state_of(w)} (0x{w:04X})")
+                                   for k, w in enumerate(words))
+                emcy = "; ".join(f"joint{k + 1} EMCY {e}" for k, e in self.emcy_log) or "no EMCY"
+                raise PlantError(f"can plant: drives not enabled within {cfg.enable_timeout_s:g} s: "
+                                 f"{states}; {emcy}")
+            time.sleep(max(0.0, start + cfg.period_s - time.perf_counter()))
+        now = time.perf_counter()
+        self._hb_seen = [now, now]
+        self._missing = [0, 0]
+        self._error_cycles = 0
+        self._running = True
+
+    def reenable(self) -> None:
+        """Clear the latched fault and run the enable sequence again (fault reset edge included).
+        Blocking, outside the RT cycle; raises PlantError if a drive does not come back."""
+        self._require_open()
+        self.fault = None
+        self._enable()
+
+    # ------------------------------------------------------------------ the cycle
+    def _cycle(self, controlwords: list[int], permille: list[int], deadline: float) -> bool:
+        """Drain, RPDOs + SYNC, wait for every TPDO slot until `deadline`; True if all arrived."""
+        bus = self._bus
+        recv = bus.recv
+        msg = recv(0.0)
+        while msg is not None:
+            self._receive(msg, False)
+            msg = recv(0.0) if time.perf_counter() < deadline else None
+        got = self._got
+        for i in range(len(got)):
+            got[i] = False
+        self._pending = len(got)
+        try:
+            now = time.perf_counter()
+            if now >= self._next_beat:  # in step with the loop: a thread may lack the GIL for long
+                bus.send(self._beat)
+                self._next_beat = now + self.config.master_heartbeat_ms * 1e-3
+            for k in (0, 1):
+                m = self._rpdo_msgs[k]
+                _RPDO.pack_into(m.data, 0, controlwords[k], permille[k])
+                bus.send(m)
+            bus.send(self._sync_msg)
+        except can.CanError as exc:
+            self._counts["send_errors"] += 1
+            self._latch(CAN_FAULT_BUS_ERROR, None, f"sending on {self.config.channel!r} failed: {exc}")
+            return False
+        self._t_sync = time.perf_counter()
+        if self.virtual_drives is not None:
+            self.virtual_drives.service(max(0.0, deadline - self._t_sync))
+        while self._pending:  # past the deadline only frames already here are taken
+            msg = recv(max(0.0, deadline - time.perf_counter()))
+            if msg is None:
+                break
+            self._receive(msg, True)
+        return self._pending == 0
+
+    def _receive(self, msg: can.Message, collecting: bool) -> None:
+        """Dispatch one frame: TPDO (only while collecting; earlier ones are stale), heartbeat,
+        EMCY, error frame; anything else on the bus is ignored."""
+        if msg.is_error_frame:
+            self._counts["error_frames"] += 1
+            if msg.arbitration_id & c4.CAN_ERR_BUSOFF:
+                self._latch(CAN_FAULT_BUS_OFF, None, "the CAN controller reports bus-off")
+            else:
+                self._errors_this_cycle += 1
+            return
+        cob = msg.arbitration_id
+        slot = self._slot_of.get(cob)
+        if slot is not None:
+            if not collecting:
+                self._counts["stale"] += 1
+            elif len(msg.data) != self._slot_struct[slot].size:
+                self._counts["bad_frames"] += 1
+            else:
+                self._raw[slot] = self._slot_struct[slot].unpack_from(msg.data)
+                if not self._got[slot]:
+                    self._got[slot] = True
+                    self._pending -= 1
+            return
+        k = self._heartbeat_of.get(cob)
+        if k is not None:
+            self._hb_seen[k] = time.perf_counter()
+            state = msg.data[0] & 0x7F if msg.data else -1
+            if state != c4.HB_OPERATIONAL:
+                what = c4.NMT_STATE_NAMES.get(state, f"state 0x{state:02X}")
+                hint = ": the drive restarted" if state == c4.HB_BOOTUP else ""
+                self._latch(CAN_FAULT_NMT, k, f"{self._who(k)} heartbeat reports {what}{hint}")
+            return
+        k = self._emcy_of.get(cob)
+        if k is not None and len(msg.data) == 8:
+            code, register = _EMCY.unpack_from(msg.data)
+            entry = EmcyError(code, register, bytes(msg.data[3:]), msg.timestamp)
+            self.emcy_log.append((k, entry))
+            self._counts["emcy"] += 1
+            if code & 0xFF00:
+                self._latch(CAN_FAULT_EMCY, k, f"{self._who(k)} EMCY {entry}, error register "
+                                               f"0x{register:02X}", emcy_code=code)
+
+    def _latch(self, code: int, joint: int | None, message: str, emcy_code: int | None = None) -> None:
+        """Record a fault; the first one after enabling becomes `fault` and stops the torque."""
+        if not self._running:
+            return  # during enable/close the sequence itself reports what it sees
+        node = None if joint is None else self.config.joints[joint].node_id
+        fault = CanFault(code, joint, node, message, time.perf_counter() - self._t_open, emcy_code)
+        self.faults.append(fault)
+        if self.fault is None:
+            self.fault = fault
+
+    def exchange(self, tau: np.ndarray, sensors: np.ndarray) -> None:
+        if self._state != "open":
+            self._require_open()
+        start = time.perf_counter()
+        counts = self._counts
+        counts["exchanges"] += 1
+        rejected = False
+        permille = self._permille
+        if self.fault is None:
+            controlwords = self._cw_enable
+            for k in (0, 1):
+                value = tau[k]
+                if math.isfinite(value):
+                    lim = self._max_permille[k]
+                    permille[k] = max(-lim, min(lim, round(value * self._permille_per_nm[k])))
+                else:
+                    rejected = True
+                    permille[k] = 0
+        else:
+            controlwords = self._cw_stop
+            permille[0] = permille[1] = 0
+        fresh = self._cycle(controlwords, permille, start + self._budget)
+        if fresh:
+            counts["fresh"] += 1
+            self._store(sensors)
+        else:
+            counts["timeouts"] += 1
+            sensors[SENS_FRESH] = 0.0
+        self._supervise()
+        if rejected:
+            counts["rejected"] += 1
+        if self.fault is not None:
+            sensors[SENS_FAULT] = FAULT_DRIVE
+        else:
+            sensors[SENS_FAULT] = FAULT_REJECTED if rejected else FAULT_NONE
+
+    def _store(self, sensors: np.ndarray) -> None:
+        """TPDO values -> joint units, with the statusword checks of an enabled drive."""
+        check = self._running and self.fault is None
+        for k in (0, 1):
+            word, position, torque = self._raw[k]
+            sensors[SENS_Q1 + k] = position * self._rad_per_inc[k] + self._offset[k]
+            sensors[SENS_COUNT1 + k] = position
+            sensors[SENS_EFFORT1 + k] = torque * self._nm_per_permille[k]
+            sensors[SENS_STATUS1 + k] = word
+            if check and word & c4.SW_STATE_MASK != 0x27:
+                if word & c4.SW_FAULT:
+                    self._latch(CAN_FAULT_DRIVE, k, f"{self._who(k)} statusword 0x{word:04X}: fault bit set")
+                else:
+                    self._latch(CAN_FAULT_STATE, k, f"{self._who(k)} left operation enabled: statusword "
+                                                    f"0x{word:04X} ({c4.state_of(word)})")
+        if len(self._raw) > 2:
+            for k in (0, 1):
+                velocity, mode = self._raw[2 + k]
+                self.velocity_actual[k] = velocity * self._rad_s_per_rpm[k]
+                if check and mode != c4.MODE_CST:
+                    self._latch(CAN_FAULT_STATE, k, f"{self._who(k)} mode display 0x6061 = {mode}, "
+                                                    "not 10 (CST)")
+        sensors[SENS_EFFORT_KIND] = EFFORT_TORQUE
+        sensors[SENS_FX] = sensors[SENS_FY] = math.nan  # no handle force sensor on the bus
+        sensors[SENS_T] = self._t_sync - self._t_open
+        drives = self.virtual_drives
+        for i in range(4):
+            sensors[SENS_TRUE_Q1 + i] = math.nan if drives is None else drives.true_state[i]
+        sensors[SENS_FRESH] = 1.0
+
+    def _supervise(self) -> None:
+        """Per-cycle counters: TPDOs missing in a row, error-frame cycles in a row, heartbeat age."""
+        cfg = self.config
+        n = len(self._got)
+        for k in (0, 1):
+            if self._got[k] and (n == 2 or self._got[2 + k]):
+                self._missing[k] = 0
+            else:
+                self._missing[k] += 1
+                if self._missing[k] == cfg.tpdo_missing_limit:
+                    self._latch(CAN_FAULT_TPDO_MISSING, k, f"no TPDO from {self._who(k)} for "
+                                                           f"{cfg.tpdo_missing_limit} cycles in a row")
+        self._error_cycles = self._error_cycles + 1 if self._errors_this_cycle else 0
+        self._errors_this_cycle = 0
+        if self._error_cycles == cfg.error_frame_limit:
+            self._latch(CAN_FAULT_BUS_ERROR, None, f"error frames in {cfg.error_frame_limit} cycles in a row")
+        if cfg.drive_heartbeat_ms and self._running:
+            now = time.perf_counter()
+            for k in (0, 1):
+                age = now - self._hb_seen[k]
+                if age > cfg.heartbeat_timeout_ms * 1e-3:
+                    self._hb_seen[k] = math.inf  # report once
+                    message = (f"no heartbeat from {self._who(k)} for {age * 1e3:.0f} ms "
+                               f"(timeout {cfg.heartbeat_timeout_ms} ms)")
+                    self._latch(CAN_FAULT_HEARTBEAT, k, message)
+
+    # ------------------------------------------------------------------ close
+    def _close(self) -> None:
+        try:
+            if self._operational and self._bus is not None:
+                self._running = False
+                self._step_until(c4.CW_QUICK_STOP, (c4.SWITCH_ON_DISABLED, c4.QUICK_STOP_ACTIVE, c4.FAULT))
+                self._step_until(c4.CW_DISABLE_VOLTAGE, (c4.SWITCH_ON_DISABLED, c4.FAULT))
+                for node in self._nodes:
+                    node.nmt.state = "PRE-OPERATIONAL"
+                if self.virtual_drives is not None:
+                    self.virtual_drives.service()
+        except Exception as exc:  # close must not raise: the bus may be gone already
+            log.warning("can plant close: %s", exc)
+        finally:
+            self._release()
+
+    def _step_until(self, controlword: int, states: tuple[str, ...]) -> None:
+        """Send `controlword` with zero torque, one SYNC per period, until every drive reports
+        one of `states` (or _CLOSE_CYCLES periods passed)."""
+        for _ in range(_CLOSE_CYCLES):
+            start = time.perf_counter()
+            if self._cycle([controlword] * 2, self._zero, start + self._budget) and \
+                    all(c4.state_of(self._raw[k][0]) in states for k in (0, 1)):
+                return
+            time.sleep(max(0.0, start + self.config.period_s - time.perf_counter()))
+
+    def _release(self) -> None:
+        """Free everything open() created, in reverse order; never raises."""
+        atexit.unregister(self.close)
+        self._operational = self._running = False
+        with contextlib.suppress(Exception):
+            if self._heartbeat_task is not None:
+                self._heartbeat_task.stop()
+        with contextlib.suppress(Exception):
+            if self._network is not None and self._network.notifier is not None:
+                self._network.notifier.stop(0.1)
+        with contextlib.suppress(Exception):
+            if self._bus is not None:
+                self._bus.shutdown()
+        with contextlib.suppress(Exception):
+            if self.virtual_drives is not None:
+                self.virtual_drives.close()
+        self._heartbeat_task = self._network = self._bus = None
+
+    def stats(self) -> dict[str, float]:
+        out = {name: float(v) for name, v in self._counts.items()}
+        out["fault_code"] = float(self.fault.code if self.fault is not None else 0)
+        out["missing1"], out["missing2"] = float(self._missing[0]), float(self._missing[1])
+        return out

@@ -1,0 +1,74 @@
+"""The paper's simple task tracked over CAN against the in-process plant, same controller.
+
+Both loops call rt_core.control.control_step with the same reference. Over CAN the sample of an
+exchange is taken at the SYNC that latches the new torque, one period older than what the
+in-process plant returns (the state after the period). So the in-process plant is run twice: as
+is, and with the controller fed the previous sample; the CAN loop must match the delayed one
+closely (what remains is the per-mille torque resolution and the short sag while the drives are
+enabled) and stay well inside the paper's +-0.4 deg joint error of the simple task.
+"""
+
+import numpy as np
+
+from drivers import open_plant
+from rt_core.control import O_SIZE, O_TAU, TUNED, control_step, new_controller_state, pack_controller
+from rt_core.params import DEFAULT_PARAMS
+from rt_core.plant import SENS_FAULT, SENS_FRESH, SENS_Q1, SENS_TRUE_Q1, new_sensors
+from rt_core.tasks import build_task
+from rt_core.trajectory import REF_Q1, REF_Q2
+
+TASK = {"move_time": 1.5, "dwell": 0.5}
+PAPER_JOINT_ERROR = np.radians(0.4)
+
+
+def simple_task():
+    probe = build_task("simple", TASK, DEFAULT_PARAMS, (0.0, 1.0))
+    start = probe.q[next(ph for ph in probe.phases if ph.name == "out").start]
+    return start, build_task("simple", TASK, DEFAULT_PARAMS, start).ref_array()  # no approach move
+
+
+def closed_loop(plant, q0, ref, delayed):
+    """True joint angles at t_k = k * dt for every cycle k; `delayed` feeds the controller the
+    sample of the previous exchange (the in-process plant returns the state at t_(k+1))."""
+    K = pack_controller(TUNED, DEFAULT_PARAMS)
+    S = new_controller_state(TUNED, q0)
+    out = np.zeros(O_SIZE)
+    dq = np.full(2, np.nan)
+    s = new_sensors()
+    s[SENS_Q1:SENS_Q1 + 2] = s[SENS_TRUE_Q1:SENS_TRUE_Q1 + 2] = q0
+    seen = s.copy()
+    true = np.empty((len(ref), 2))
+    with plant:
+        for k in range(len(ref)):
+            control_step(K, S, seen[SENS_Q1:SENS_Q1 + 2], dq, ref[k], True, out)
+            if delayed:
+                seen[:] = s
+                true[k] = s[SENS_TRUE_Q1:SENS_TRUE_Q1 + 2]
+            plant.exchange(out[O_TAU:O_TAU + 2], s)
+            if not delayed:
+                seen = s
+                true[k] = s[SENS_TRUE_Q1:SENS_TRUE_Q1 + 2]
+            assert s[SENS_FRESH] == 1.0 and s[SENS_FAULT] == 0.0
+    return true
+
+
+def test_simple_task_over_can_matches_the_in_process_plant(request):
+    q0, ref = simple_task()
+    target = ref[:, [REF_Q1, REF_Q2]]
+    can_plant = open_plant("can", virtual_drive=True, channel=request.node.name, q0=tuple(q0))
+    can_q = closed_loop(can_plant, q0, ref, delayed=False)
+    delayed_q = closed_loop(open_plant("virtual", q0=tuple(q0)), q0, ref, delayed=True)
+    direct_q = closed_loop(open_plant("virtual", q0=tuple(q0)), q0, ref, delayed=False)
+    err_can = np.abs(can_q - target)[1:]
+    err_delayed = np.abs(delayed_q - target)[1:]
+    err_direct = np.abs(direct_q[:-1] - target[1:])  # sample k is t_(k+1)
+    mae = {"can": err_can.mean(0), "delayed": err_delayed.mean(0), "direct": err_direct.mean(0)}
+    print({name: np.round(v * 1e3, 3).tolist() for name, v in mae.items()}, "mrad MAE",
+          "max |can - delayed| mrad", np.round(np.abs(can_q - delayed_q).max(0) * 1e3, 3).tolist(),
+          "max error can mrad", np.round(err_can.max(0) * 1e3, 3).tolist())
+    assert np.all(np.abs(mae["can"] - mae["delayed"]) < 0.15e-3)  # the same loop, to 0.15 mrad
+    gap = np.abs(can_q - delayed_q)
+    assert gap.max() < 2e-3  # largest in the first 0.25 s: the sag while the drives were enabled
+    assert gap[250:].max() < 1e-3
+    assert err_can.max() < 0.5 * PAPER_JOINT_ERROR
+    assert np.all(mae["direct"] <= mae["can"])  # the period of latency costs, it does not help
