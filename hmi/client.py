@@ -22,11 +22,13 @@ from __future__ import annotations
 import itertools
 import os
 import threading
+import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import zmq
 
+from hmi.telemetry import TelemetrySubscriber
 from rt_core.protocol import (
     BAD_MESSAGE,
     DEFAULT_COMMAND_ENDPOINT,
@@ -39,10 +41,14 @@ from rt_core.protocol import (
     encode_request,
 )
 
-from hmi.telemetry import TelemetrySubscriber
-
 NO_REPLY = "NO_REPLY"  # client side: no reply within the timeout (no daemon, or it is stuck)
 DEFAULT_TIMEOUT = 2.0  # s; a loopback round trip takes about 0.1 ms, the daemon bounds its own waits
+
+
+def is_ready(status: dict[str, Any]) -> bool:
+    """True when a status says the RT loop runs and its estimator has settled (a daemon without these
+    keys counts as ready): what a client waits for after the daemon starts."""
+    return bool(status.get("running", True)) and bool(status.get("estimator_ready", True))
 
 
 class DaemonError(Exception):
@@ -103,7 +109,11 @@ class Client:
             sock = self._context.socket(zmq.REQ)
             sock.setsockopt(zmq.LINGER, 0)
             sock.setsockopt(zmq.SNDTIMEO, int(self.timeout * 1000))
-            sock.connect(self.endpoint)
+            try:
+                sock.connect(self.endpoint)
+            except zmq.ZMQError as exc:
+                sock.close(linger=0)
+                raise ValueError(f"command endpoint {self.endpoint!r}: {exc}") from None
             self._socket = sock
         return self._socket
 
@@ -121,14 +131,15 @@ class Client:
             sock = self._open()
             try:
                 sock.send(frame)
-                if not sock.poll(int(timeout * 1000)):
-                    raise NoDaemonError(self.endpoint, timeout, cmd)
-                raw = sock.recv()
-            except (zmq.Again, NoDaemonError) as exc:
+                raw = sock.recv() if sock.poll(int(timeout * 1000)) else None
+            except zmq.Again:
+                raw = None
+            except BaseException:  # Ctrl-C in the middle: this REQ socket is out of step now
+                self._discard_socket()
+                raise
+            if raw is None:
                 self._discard_socket()  # REQ would refuse the next send: start afresh
-                if isinstance(exc, NoDaemonError):
-                    raise
-                raise NoDaemonError(self.endpoint, timeout, cmd) from None
+                raise NoDaemonError(self.endpoint, timeout, cmd)
             try:
                 reply = decode_reply(raw)
             except ProtocolError as exc:
@@ -160,9 +171,11 @@ class Client:
         """Robot parameters, controller configuration, task catalog, endpoints, limits."""
         return self.call("get_config")
 
-    def heartbeat(self) -> dict[str, Any]:
-        """Liveness check (protocol version, daemon time); will renew the control lease."""
-        return self.call("heartbeat")
+    def heartbeat(self, deadman: str | None = None) -> dict[str, Any]:
+        """Liveness check (protocol version, daemon time). deadman="arm" arms the daemon's deadman:
+        from then on every heartbeat must come within its timeout or the daemon faults
+        (HEARTBEAT_LOST); "disarm" disarms it."""
+        return self.call("heartbeat", None if deadman is None else {"deadman": deadman})
 
     def enable(self) -> dict[str, Any]:
         return self.call("enable")
@@ -192,12 +205,32 @@ class Client:
 
     def set_controller(self, kind: str, preset: str | None = None,
                        covariances: str | None = None) -> dict[str, Any]:
-        """"fbc" or "fbc_dfk", optionally with gains/covariances from a preset of rt_core.control."""
+        """Controller kind "fbc" or "fbc_dfk", optionally with the gains/covariances of a preset."""
         args = {k: v for k, v in (("kind", kind), ("preset", preset), ("covariances", covariances))
                 if v is not None}
         return self.call("set_controller", args)
 
     # --- helpers --------------------------------------------------------------------------------
+    def wait_ready(self, timeout: float = 30.0, poll: float = 0.05) -> dict[str, Any]:
+        """Poll `status` until the RT loop runs and its estimator has settled (commands such as
+        enable are refused before that); returns that status. NoDaemonError after `timeout`."""
+        deadline = time.monotonic() + timeout
+        while True:
+            st = self.status()
+            if is_ready(st):
+                return st
+            if time.monotonic() > deadline:
+                raise NoDaemonError(self.endpoint, timeout, "status (waiting for the RT loop to be ready)")
+            time.sleep(poll)
+
+    def wait_mode(self, modes: tuple[str, ...], timeout: float, poll: float = 0.05) -> dict[str, Any]:
+        """Poll `status` until its mode is one of `modes`; returns that status, or the last one
+        seen after `timeout` (the caller checks its mode)."""
+        deadline = time.monotonic() + timeout
+        while (st := self.status()).get("mode") not in modes and time.monotonic() < deadline:
+            time.sleep(poll)
+        return st
+
     def subscribe(self, topics: tuple[bytes, ...] = (TOPIC_STATE, TOPIC_STATUS),
                   **kwargs: Any) -> TelemetrySubscriber:
         """A telemetry subscriber on this daemon's telemetry endpoint."""
@@ -211,17 +244,21 @@ class Client:
 
 
 class Heartbeat:
-    """Background thread sending `heartbeat` every `period` seconds on its own socket, to keep the
-    deadman lease fresh (docs/PROTOCOL.md section 8). Failures are counted, never raised; `on_error`
-    (if given) is called with each DaemonError from the heartbeat thread."""
+    """Background thread sending `heartbeat` every `period` seconds on its own socket.
+
+    With `deadman` it arms the daemon's deadman on every beat and disarms it on a clean `stop()`:
+    if this process dies or hangs, the daemon faults (HEARTBEAT_LOST, torque off) once no beat came
+    within its `heartbeat_timeout`; keep `period` well below that (a third). Failures are counted,
+    never raised; `on_error` (if given) is called with each DaemonError from the heartbeat thread."""
 
     def __init__(self, endpoint: str = DEFAULT_COMMAND_ENDPOINT, period: float = 0.5, *,
-                 timeout: float = DEFAULT_TIMEOUT, context: zmq.Context | None = None,
+                 deadman: bool = False, timeout: float = DEFAULT_TIMEOUT, context: zmq.Context | None = None,
                  on_error: Callable[[DaemonError], None] | None = None) -> None:
         if not period > 0:
             raise ValueError(f"period must be > 0 s, got {period!r}")
         self.endpoint = endpoint
         self.period = period
+        self.deadman = deadman
         self.timeout = min(timeout, max(period, 0.05))  # a late beat is worth less than the next one
         self._context = context
         self.on_error = on_error
@@ -255,15 +292,20 @@ class Heartbeat:
         with Client(self.endpoint, self.timeout, name=f"hmi-heartbeat-{os.getpid()}",
                     context=self._context) as client:
             while not self._stop.is_set():
-                try:
-                    client.heartbeat()
-                    self.beats += 1
-                except DaemonError as exc:
-                    self.failures += 1
-                    self.last_error = exc
-                    if self.on_error is not None:
-                        self.on_error(exc)
+                self._beat(client, "arm" if self.deadman else None)
                 self._stop.wait(self.period)
+            if self.deadman and self.beats:
+                self._beat(client, "disarm")
+
+    def _beat(self, client: Client, deadman: str | None) -> None:
+        try:
+            client.heartbeat(deadman)
+            self.beats += 1
+        except DaemonError as exc:
+            self.failures += 1
+            self.last_error = exc
+            if self.on_error is not None:
+                self.on_error(exc)
 
     def __enter__(self) -> Heartbeat:
         if self._thread is None:

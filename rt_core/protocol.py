@@ -131,7 +131,11 @@ COMMANDS: dict[str, CommandSpec] = {c.name: c for c in (
     CommandSpec("status", "daemon mode, faults, controller, task and loop statistics", needs_lease=False),
     CommandSpec("get_config", "parameters, controller configuration, endpoints and limits",
                 needs_lease=False),
-    CommandSpec("heartbeat", "liveness check; will renew the control lease", needs_lease=False),
+    CommandSpec("heartbeat", "liveness check; deadman=arm arms the daemon's deadman, which every later "
+                "heartbeat refreshes (HEARTBEAT_LOST fault when one is late); will renew the control lease",
+                args={"deadman": Arg("choice", choices=("arm", "disarm"),
+                                     doc="arm or disarm the deadman (timeout: [safety] heartbeat_timeout)")},
+                needs_lease=False),
     CommandSpec("enable", "enable the drives and hold the current position", (MODE_IDLE,)),
     CommandSpec("disable", "disable the drives (torque off)", (MODE_ENABLED,)),
     CommandSpec("start", "start a task; its parameters are validated before the mode changes",

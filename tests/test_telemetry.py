@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import zmq
 
-from rt_core import protocol as P
 from hmi.telemetry import TelemetrySubscriber
+from rt_core import protocol as P
 from rt_core import telemetry as T
 
 

@@ -1,0 +1,332 @@
+"""`itbot hmi ACTION`: the supervisory client on the command line (docs/HMI.md).
+
+Actions: status, tasks, enable, disable, run TASK [--param k=v ...] [--wait], stop, estop, reset,
+gains, controller, monitor, record FILE, plot FILE. Options --endpoint, --telemetry-endpoint,
+--timeout and --json go before or after the action. Exit status: 0 ok, 1 the daemon refused
+(error reply) or a waited-for task ended in FAULT/ESTOP, 2 bad arguments (here or the daemon's
+BAD_ARGS), 3 no daemon answered / no telemetry, 130 Ctrl-C. Nothing here imports numba.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+DEFAULT_COMMAND_ENDPOINT = "tcp://127.0.0.1:5555"  # rt_core.protocol's defaults, without importing it here
+DEFAULT_TELEMETRY_ENDPOINT = "tcp://127.0.0.1:5556"
+EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+def _common_options(p: argparse.ArgumentParser, suppress: bool) -> None:
+    """The global options; on the action parsers they default to SUPPRESS so either place works."""
+
+    def default(value: object) -> object:
+        return argparse.SUPPRESS if suppress else value
+
+    p.add_argument("--endpoint", default=default(DEFAULT_COMMAND_ENDPOINT), metavar="EP",
+                   help=f"daemon command endpoint (default {DEFAULT_COMMAND_ENDPOINT})")
+    p.add_argument("--telemetry-endpoint", default=default(DEFAULT_TELEMETRY_ENDPOINT), metavar="EP",
+                   help=f"daemon telemetry endpoint (default {DEFAULT_TELEMETRY_ENDPOINT})")
+    p.add_argument("--timeout", type=float, default=default(2.0), metavar="S",
+                   help="seconds to wait for each reply (default 2)")
+    p.add_argument("--json", action="store_true", default=default(False),
+                   help="print one JSON object (results and errors) for scripts")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("hmi", help="supervisory client: status, tasks, monitor, record, plot",
+                       description="Talk to a running RT daemon (start one with: itbot rt --plant virtual).")
+    _common_options(p, suppress=False)
+    acts = p.add_subparsers(dest="action", metavar="ACTION", required=True, parser_class=type(p))
+
+    def action(name: str, help: str) -> argparse.ArgumentParser:
+        a = acts.add_parser(name, help=help, description=help)
+        _common_options(a, suppress=True)
+        return a
+
+    action("status", "mode, faults, controller, task and loop statistics")
+    action("tasks", "the daemon's task catalog: tasks, parameters, units, ranges, defaults")
+    action("enable", "enable the drives and hold position (IDLE -> ENABLED)")
+    action("disable", "disable the drives, torque off (ENABLED -> IDLE)")
+    r = action("run", "start a therapy task; parameters are checked before anything moves")
+    r.add_argument("task", metavar="TASK", help="task name (see: itbot hmi tasks)")
+    r.add_argument("--param", "-p", action="append", default=[], metavar="NAME=VALUE",
+                   help="task parameter, repeatable, e.g. -p move_time=3 -p cycles=5")
+    r.add_argument("--wait", action="store_true", help="wait until the task has ended; Ctrl-C stops it")
+    action("stop", "smooth stop of the running task, then hold (ENABLED)")
+    e = action("estop", "emergency stop, accepted in every mode; ESTOP until reset")
+    e.add_argument("--reason", metavar="TEXT", help="free text for the daemon's log")
+    action("reset", "clear a fault or e-stop once its cause is gone (-> IDLE)")
+    g = action("gains", "set the FBC gains (without options: show the gains in force)")
+    g.add_argument("--kp", nargs=2, type=float, metavar=("J1", "J2"), help="proportional gains, 1/s^2")
+    g.add_argument("--kd", nargs=2, type=float, metavar=("J1", "J2"), help="derivative gains, 1/s")
+    c = action("controller", "choose FBC or FBC + DFK (IDLE or ENABLED)")
+    c.add_argument("kind", choices=("fbc", "fbc_dfk"), help="controller kind")
+    c.add_argument("--preset", metavar="NAME", help="gains and covariances of a preset (tuned, paper, ...)")
+    c.add_argument("--covariances", metavar="NAME", help="DFK covariances of another preset")
+    m = action("monitor", "live terminal view; SPACE or e = E-STOP, s = stop task, q = quit")
+    m.add_argument("--rate", type=float, default=15.0, metavar="HZ", help="refresh rate, 1-30 (default 15)")
+    m.add_argument("--duration", type=float, metavar="S", help="quit after S seconds (default: on q)")
+    rec = action("record", "record every telemetry sample to an MCAP file (Ctrl-C ends it cleanly)")
+    rec.add_argument("file", metavar="FILE", help="output .mcap file")
+    rec.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)")
+    rec.add_argument("--flush-interval", type=float, default=0.5, metavar="S",
+                     help="seconds between flushes to disk: the most a killed recorder loses (default 0.5)")
+    rec.add_argument("--wait", type=float, default=10.0, metavar="S",
+                     help="give up (exit 3) if no telemetry arrives within S seconds (default 10)")
+    rec.add_argument("--no-compress", action="store_true", help="write uncompressed chunks")
+    pl = action("plot", "figures (paper Figs 9-12 style) and metrics.json from a recording")
+    pl.add_argument("file", metavar="FILE", help="an .mcap recording")
+    pl.add_argument("--out", default="out/plot", metavar="DIR", help="output directory (default out/plot)")
+    pl.add_argument("--title", help="figure title (default: the file name)")
+    p.set_defaults(handler=run)
+
+
+# --- output helpers -----------------------------------------------------------------------------
+def _emit(args: argparse.Namespace, result: object, text: str) -> None:
+    import json
+
+    print(json.dumps(result) if args.json else text)
+
+
+def _fail(args: argparse.Namespace, code: str, message: str, status: int) -> int:
+    import json
+    import sys
+
+    if args.json:
+        print(json.dumps({"ok": False, "error": {"code": code, "message": message}}))
+    else:
+        print(f"itbot hmi {args.action}: error: {code}: {message}", file=sys.stderr)
+    return status
+
+
+def run(args: argparse.Namespace) -> int:
+    """Dispatch one action; every failure becomes a message and an exit status (module docstring)."""
+    from hmi.client import DaemonError, NoDaemonError
+    from hmi.tasks import TaskParamError
+
+    try:
+        if not args.timeout > 0:
+            raise ValueError(f"--timeout {args.timeout}: must be > 0 s")
+        return ACTIONS[args.action](args)
+    except KeyboardInterrupt:
+        return _fail(args, "INTERRUPTED", "Ctrl-C", EXIT_INTERRUPTED)
+    except NoDaemonError as exc:
+        return _fail(args, exc.code, exc.message, EXIT_NO_DAEMON)
+    except DaemonError as exc:
+        return _fail(args, exc.code, exc.message, EXIT_USAGE if exc.code == "BAD_ARGS" else EXIT_REFUSED)
+    except TimeoutError as exc:  # before OSError, its base class
+        return _fail(args, "NO_TELEMETRY", str(exc), EXIT_NO_DAEMON)
+    except (TaskParamError, ValueError) as exc:
+        return _fail(args, "BAD_ARGS", str(exc), EXIT_USAGE)
+    except OSError as exc:
+        return _fail(args, "IO_ERROR", str(exc), EXIT_USAGE)
+
+
+def _client(args: argparse.Namespace):  # noqa: ANN202 - hmi.client.Client, imported lazily
+    from hmi.client import Client
+
+    return Client(args.endpoint, args.timeout, telemetry_endpoint=args.telemetry_endpoint)
+
+
+# --- actions ------------------------------------------------------------------------------------
+def _scalars(d: object) -> str:
+    """`key value` pairs of the scalar entries of a map (floats to 4 significant digits)."""
+    if not isinstance(d, dict):
+        return str(d)
+    return "  ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in d.items()
+                     if not isinstance(v, (list, dict)))
+
+
+def _status_text(st: dict) -> str:
+    fault = st.get("fault") if isinstance(st.get("fault"), dict) else {}
+    progress = f"  progress {st['task_progress']}" if st.get("task_progress") else ""
+    lines = [
+        f"mode        {st.get('mode')} (code {st.get('mode_code')})",
+        f"task        {st.get('task') or '-'}{progress}",
+        f"controller  {st.get('controller')} {st.get('controller_label', '')}".rstrip(),
+        f"faults      {', '.join(map(str, st.get('faults') or [])) or 'none'}",
+    ]
+    if fault.get("message"):
+        lines.append(f"fault       {fault['message']}")
+    if isinstance(st.get("gains"), dict):
+        lines.append(f"gains       kp {st['gains'].get('kp')} 1/s^2  kd {st['gains'].get('kd')} 1/s")
+    lines.append(f"loop        {_scalars(st.get('loop'))}")
+    if isinstance(st.get("telemetry"), dict):
+        lines.append(f"telemetry   {_scalars(st['telemetry'])}")
+    return "\n".join(lines)
+
+
+def _status(args: argparse.Namespace) -> int:
+    with _client(args) as c:
+        st = c.status()
+    _emit(args, st, _status_text(st))
+    return EXIT_OK
+
+
+def _tasks(args: argparse.Namespace) -> int:
+    import sys
+
+    from hmi.client import NoDaemonError
+    from hmi.tasks import describe
+
+    try:
+        with _client(args) as c:
+            catalog = c.get_config()["tasks"]
+    except NoDaemonError as exc:
+        print(f"note: {exc.message}\nnote: showing the built-in catalog (the daemon's may differ)",
+              file=sys.stderr)
+        from rt_core.tasks import task_catalog  # the offline fallback; this one loads numba
+
+        catalog = task_catalog()
+    _emit(args, catalog, describe(catalog))
+    return EXIT_OK
+
+
+def _simple(cmd: str):  # noqa: ANN202 - an action function
+    """Actions that send one argument-less command and print the resulting mode."""
+
+    def action(args: argparse.Namespace) -> int:
+        with _client(args) as c:
+            result = c.call(cmd)
+        _emit(args, result, f"{cmd}: mode {result.get('mode')}")
+        return EXIT_OK
+
+    return action
+
+
+def _estop(args: argparse.Namespace) -> int:
+    with _client(args) as c:
+        result = c.estop(args.reason)
+    _emit(args, result, f"E-STOP: mode {result.get('mode')} (clear with: itbot hmi reset)")
+    return EXIT_OK
+
+
+def _run_task(args: argparse.Namespace) -> int:
+    import sys
+
+    from hmi.tasks import check_task, parse_assignments, reach_of
+
+    raw = parse_assignments(args.param)
+    with _client(args) as c:
+        config = c.get_config()
+        params = check_task(config.get("tasks", {}), args.task, raw, reach_of(config))
+        result = c.start(args.task, **params)
+        if not args.wait:
+            _emit(args, result, f"started {args.task}: mode {result.get('mode')}, "
+                                f"duration {result.get('duration', 0):.1f} s")
+            return EXIT_OK
+        if not args.json:
+            print(f"running {args.task} ({result.get('duration', 0):.1f} s); Ctrl-C stops it",
+                  file=sys.stderr)
+        try:
+            st = c.wait_mode(("IDLE", "ENABLED", "FAULT", "ESTOP"), float(result.get("duration") or 0) + 30.0,
+                             poll=0.2)
+        except KeyboardInterrupt:
+            st = c.stop()
+            _emit(args, {"started": result, "final": st, "interrupted": True},
+                  f"interrupted: task stopped, mode {st.get('mode')}")
+            return EXIT_INTERRUPTED
+    ended_ok = st.get("mode") == "ENABLED"
+    _emit(args, {"started": result, "final": st},
+          f"{args.task} ended: mode {st.get('mode')}" + ("" if ended_ok else f", faults {st.get('faults')}"))
+    return EXIT_OK if ended_ok else EXIT_REFUSED
+
+
+def _gains(args: argparse.Namespace) -> int:
+    with _client(args) as c:
+        if args.kp is None and args.kd is None:
+            st = c.status()
+            gains = {"controller": st.get("controller"), "label": st.get("controller_label"),
+                     **(st.get("gains") or {})}
+            _emit(args, gains, f"controller {gains['controller']} ({gains['label']})  kp {gains.get('kp')} "
+                               f"1/s^2  kd {gains.get('kd')} 1/s")
+            return EXIT_OK
+        result = c.set_gains(args.kp, args.kd)
+    _emit(args, result, f"kp {result.get('kp')} 1/s^2   kd {result.get('kd')} 1/s")
+    return EXIT_OK
+
+
+def _controller(args: argparse.Namespace) -> int:
+    with _client(args) as c:
+        result = c.set_controller(args.kind, args.preset, args.covariances)
+    _emit(args, result, f"controller {result.get('kind')} preset {result.get('preset')}")
+    return EXIT_OK
+
+
+def _monitor(args: argparse.Namespace) -> int:
+    import sys
+
+    from hmi.monitor import run_monitor
+
+    if not 1.0 <= args.rate <= 30.0:
+        raise ValueError(f"--rate {args.rate}: must be in [1, 30] Hz")
+    if not (sys.stdin.isatty() and sys.stdout.isatty()):
+        raise ValueError("the monitor needs a terminal (stdin and stdout); "
+                         "use `status` or `record` in scripts")
+    with _client(args) as c, c.subscribe() as sub:
+        stats = run_monitor(c, sub, args.rate, args.duration)
+    info = {"frames": stats.frames, "seconds": round(stats.seconds, 3),
+            "refresh_hz": round(stats.refresh_hz, 2), "estops": stats.estops, "samples": stats.samples,
+            "gaps": sub.tracker.gaps, "missing": sub.tracker.missing}
+    _emit(args, info, f"monitor: {stats.frames} frames in {stats.seconds:.1f} s ({stats.refresh_hz:.1f} Hz), "
+                      f"{stats.samples} samples, {sub.tracker.gaps} gaps, {stats.estops} e-stops sent")
+    return EXIT_OK
+
+
+def _record(args: argparse.Namespace) -> int:
+    import signal
+    import sys
+    import threading
+
+    from hmi.client import DaemonError
+    from hmi.recording import record
+
+    if args.duration is not None and not args.duration > 0:
+        raise ValueError(f"--duration {args.duration}: must be > 0 s")
+    stop = threading.Event()
+    ends = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)  # Ctrl-C, kill, the SSH session closing
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in ends}
+    try:
+        with _client(args) as c:
+            try:
+                config = c.call("get_config", timeout=min(args.timeout, 1.0))
+            except DaemonError as exc:
+                config = None
+                print(f"note: daemon configuration not attached ({exc.code})", file=sys.stderr)
+            meta = {"command_endpoint": args.endpoint, "telemetry_endpoint": args.telemetry_endpoint,
+                    "recorder": "itbot hmi record"}
+            with c.subscribe(rcvhwm=100_000) as sub:
+                if not args.json:
+                    until = f"{args.duration:g} s" if args.duration else "until Ctrl-C"
+                    print(f"recording {args.telemetry_endpoint} to {args.file} ({until})", file=sys.stderr)
+                stats = record(sub, args.file, args.duration, stop=stop, first_timeout=args.wait,
+                               flush_interval=args.flush_interval, compress=not args.no_compress,
+                               metadata=meta, config=config)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    info = stats.to_json()
+    _emit(args, info, f"recorded {stats.samples} samples (seq {stats.first_seq}..{stats.last_seq}), "
+                      f"{stats.status} status, {len(stats.gaps)} gaps ({stats.missing} samples lost) "
+                      f"in {stats.wall_s:.1f} s to {stats.path} ({stats.bytes} bytes)")
+    return EXIT_OK
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hmi.metrics import format_table
+    from hmi.plots import plot_recording
+
+    if not Path(args.file).is_file():
+        raise ValueError(f"{args.file}: no such recording")
+    files, metrics = plot_recording(args.file, args.out, args.title)
+    metrics["figures"] = [str(f) for f in files]
+    _emit(args, metrics, f"{format_table(metrics)}\nwrote {', '.join(metrics['figures'])} and "
+                         f"{Path(args.out) / 'metrics.json'}")
+    return EXIT_OK
+
+
+ACTIONS = {"status": _status, "tasks": _tasks, "enable": _simple("enable"), "disable": _simple("disable"),
+           "run": _run_task, "stop": _simple("stop"), "estop": _estop, "reset": _simple("reset"),
+           "gains": _gains, "controller": _controller, "monitor": _monitor, "record": _record, "plot": _plot}

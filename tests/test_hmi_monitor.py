@@ -1,0 +1,217 @@
+"""The monitor in a pseudo-terminal (stdlib pty, 80x24): renders mode and values, 'q' quits and
+restores the terminal, the e-stop key sends estop even with the telemetry stream down."""
+
+from __future__ import annotations
+
+import fcntl
+import math
+import os
+import pty
+import re
+import select
+import struct
+import subprocess
+import sys
+import termios
+import time
+
+import pytest
+from test_hmi_client import FakeDaemon
+
+from hmi.monitor import MonitorView, render
+from rt_core import protocol as P
+
+CSI = re.compile(r"\x1b\[([?0-9;]*)([@-~])")
+
+
+class Screen:
+    """Just enough of a VT100 to know what is on the screen: curses redraws only what changed,
+    so the raw byte stream does not hold the screen's text."""
+
+    def __init__(self, rows: int = 24, cols: int = 80) -> None:
+        self.h, self.w = rows, cols
+        self.cells = [[" "] * cols for _ in range(rows)]
+        self.y = self.x = 0
+
+    def feed(self, text: str) -> None:
+        i = 0
+        while i < len(text):
+            ch = text[i]
+            m = CSI.match(text, i) if ch == "\x1b" else None
+            if m:
+                self._csi(m.group(1), m.group(2))
+                i = m.end()
+                continue
+            if ch == "\x1b":  # ESC ( B and friends: charset selection, keypad modes, save/restore
+                i += 3 if text[i + 1:i + 2] in ("(", ")") else 2
+                continue
+            if ch == "\r":
+                self.x = 0
+            elif ch == "\n":
+                self.y = min(self.y + 1, self.h - 1)
+            elif ch == "\b":
+                self.x = max(0, self.x - 1)
+            elif ch >= " ":
+                if self.x >= self.w:
+                    self.x, self.y = 0, min(self.y + 1, self.h - 1)
+                self.cells[self.y][self.x] = ch
+                self.x += 1
+            i += 1
+
+    def _csi(self, params: str, final: str) -> None:
+        if params.startswith("?"):
+            return  # private modes (cursor visibility, keypad)
+        n = [int(p) if p else 0 for p in params.split(";")] if params else []
+        first = n[0] if n else 0
+        if final in "Hf":
+            self.y = min(self.h - 1, max(1, first) - 1)
+            self.x = min(self.w - 1, max(1, n[1] if len(n) > 1 else 1) - 1)
+        elif final in "ABCD":
+            step = max(1, first)
+            dy, dx = {"A": (-step, 0), "B": (step, 0), "C": (0, step), "D": (0, -step)}[final]
+            self.y = min(self.h - 1, max(0, self.y + dy))
+            self.x = min(self.w - 1, max(0, self.x + dx))
+        elif final == "K":
+            lo, hi = {0: (self.x, self.w), 1: (0, self.x + 1), 2: (0, self.w)}[first]
+            self.cells[self.y][lo:hi] = [" "] * (hi - lo)
+        elif final == "J":
+            rows = {0: range(self.y + 1, self.h), 1: range(0, self.y), 2: range(self.h)}[first]
+            if first == 0:
+                self._csi("0", "K")
+            for r in rows:
+                self.cells[r] = [" "] * self.w
+
+    def text(self) -> str:
+        return "\n".join("".join(r) for r in self.cells)
+
+
+def _controlling_tty() -> None:
+    """In the child: a new session whose controlling terminal is the pty, so Ctrl-C is SIGINT."""
+    os.setsid()
+    fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+
+class PtyMonitor:
+    """`itbot hmi monitor` on the slave side of a pty of 80x24 (TERM=vt100)."""
+
+    def __init__(self, endpoint: str, telemetry_endpoint: str, *extra: str) -> None:
+        self.master, slave = pty.openpty()
+        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 80, 0, 0))
+        self.tty_before = termios.tcgetattr(slave)
+        env = {**os.environ, "TERM": "vt100", "LINES": "24", "COLUMNS": "80"}
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "itbot", "hmi", "--endpoint", endpoint, "--telemetry-endpoint",
+             telemetry_endpoint, "monitor", "--rate", "20", *extra],
+            stdin=slave, stdout=slave, stderr=slave, env=env, preexec_fn=_controlling_tty)
+        self.slave = slave
+        self.screen = Screen()
+        self.raw = ""
+
+    def read(self, timeout: float = 0.1) -> None:
+        while select.select([self.master], [], [], timeout)[0]:
+            try:
+                chunk = os.read(self.master, 65536).decode(errors="replace")
+            except OSError:  # the child closed the pty
+                return
+            if not chunk:
+                return
+            self.raw += chunk
+            self.screen.feed(chunk)
+            timeout = 0.0
+
+    def pump(self, seconds: float) -> None:
+        """Keep reading (and emulating) for `seconds`."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.read(0.05)
+
+    def wait_for(self, needle: str, timeout: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout
+        while needle not in self.screen.text():
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                self.read(0.2)
+                raise AssertionError(f"{needle!r} never shown; screen:\n{self.screen.text()}")
+            self.read(0.1)
+
+    def key(self, k: str) -> None:
+        os.write(self.master, k.encode())
+
+    def close(self) -> int:
+        try:
+            deadline = time.monotonic() + 10
+            while self.proc.poll() is None and time.monotonic() < deadline:
+                self.read(0.1)  # keep draining: a full pty would block the child
+            rc = self.proc.wait(0.1)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait(5)
+            self.read(0.1)
+            self.tty_after = termios.tcgetattr(self.slave)
+            os.close(self.slave)
+            os.close(self.master)
+        return rc
+
+
+@pytest.fixture
+def fake():
+    d = FakeDaemon()
+    yield d
+    d.close()
+
+
+def test_monitor_renders_mode_values_and_quits_on_q(fake):
+    fake.mode = P.MODE_ENABLED
+    mon = PtyMonitor(fake.endpoint, fake.telemetry_endpoint)
+    try:
+        mon.wait_for("MODE ENABLED")
+        mon.wait_for("refresh")
+        for label in ("ref deg", "err mm", "tau N m", "E-STOP", "gaps 0", "late_max_us 12.5"):
+            mon.wait_for(label)
+        mon.wait_for(f"{math.degrees(fake.q[0] - 0.001):.3f}")  # joint 1 actual angle in degrees
+        mon.pump(1.5)  # let it refresh for a while
+        mon.key("q")
+    finally:
+        rc = mon.close()
+    assert rc == 0
+    assert "estop" not in fake.cmds()
+    lflag = termios.ICANON | termios.ECHO
+    assert mon.tty_after[3] & lflag == mon.tty_before[3] & lflag == lflag  # terminal restored
+    m = re.search(r"monitor: (\d+) frames in ([\d.]+) s \(([\d.]+) Hz\)", mon.raw)
+    assert m and int(m.group(1)) >= 5 and float(m.group(3)) <= 21.0, mon.raw[-500:]  # never above --rate
+    print(m.group(0))
+
+
+def test_estop_key_works_with_the_telemetry_stream_down():
+    fake = FakeDaemon(telemetry=False, task_duration=600)
+    fake.mode, fake.task_t0 = P.MODE_RUNNING, time.monotonic()
+    mon = PtyMonitor(fake.endpoint, fake.telemetry_endpoint)
+    try:
+        mon.wait_for("TELEMETRY DOWN")
+        mon.wait_for("MODE RUNNING")  # from the `status` command instead
+        mon.key(" ")
+        mon.wait_for("E-STOP SENT AND ACKNOWLEDGED")
+        assert fake.mode == P.MODE_ESTOP and fake.cmds().count("estop") == 1
+        mon.key("\x03")  # Ctrl-C quits cleanly too
+    finally:
+        rc = mon.close()
+        fake.close()
+    assert rc == 0
+    assert next(r for r in fake.requests if r.cmd == "estop").args == {"reason": "monitor key"}
+
+
+def test_render_fits_80x24_and_shows_errors_in_deg_and_mm():
+    sample = {"t": 1.0, "seq": 1000, "mode": P.MODE_FAULT, "q": [0.1, 0.2],
+              "q_ref": [0.1 + math.radians(0.25), 0.2], "tau": [1.5, -0.25], "x": [0.3, 0.25],
+              "x_ref": [0.302, 0.25], "force": [3.0, 0.0], "fault": 3}
+    status = {"mode": "FAULT", "faults": ["TRACKING"]}
+    view = MonitorView("tcp://127.0.0.1:5555", sample=sample, status=status, telemetry_age=0.05, gaps=2,
+                       missing=7)
+    lines = render(view)
+    text = "\n".join(t for t, _ in lines)
+    assert len(lines) <= 24 and all(len(t) <= 80 for t, _ in lines)
+    assert "MODE FAULT" in text and "TRACKING" in text and "gaps 2 (7 samples lost here)" in text
+    assert "     0.250" in lines[4][0]  # joint 1 error, degrees
+    assert "     2.000" in next(t for t, _ in lines if t.startswith("x "))  # x error, mm
+    assert lines[1][1] == "alarm" and lines[-1][0] == ""
+    assert render(MonitorView("x"), width=20)  # a tiny terminal clips, never crashes
