@@ -13,9 +13,10 @@ import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+from rt_core.taskspec import ParamSpec, TaskError
 
-class TaskParamError(ValueError):
-    """A task or parameter the catalog does not allow; the message names it and what is valid."""
+TaskParamError = TaskError
+"""A task or parameter the catalog does not allow; the message names it and what is valid."""
 
 
 def parse_assignments(items: Iterable[str]) -> dict[str, str]:
@@ -30,46 +31,6 @@ def parse_assignments(items: Iterable[str]) -> dict[str, str]:
             raise TaskParamError(f"--param {key} given twice")
         out[key] = value.strip()
     return out
-
-
-def _signed(value: Any) -> str | None:
-    """Choice text: integers are written signed so that 1, "1" and "+1" all mean "+1"."""
-    if isinstance(value, bool):
-        return None
-    if isinstance(value, int):
-        return f"{value:+d}"
-    if isinstance(value, str):
-        try:
-            return f"{int(value.strip()):+d}"
-        except ValueError:
-            return value.strip()
-    return None
-
-
-def _coerce(spec: Mapping[str, Any], value: Any, where: str) -> float | int | str:
-    kind = spec.get("type")
-    unit = spec.get("unit") or "-"
-    if kind == "choice":
-        choices = list(spec.get("choices") or [])
-        key = _signed(value)
-        if key not in choices:
-            raise TaskParamError(f"{where} = {value!r}: must be one of {', '.join(choices)}")
-        return key
-    what = "a whole number" if kind == "int" else "a number"
-    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
-        raise TaskParamError(f"{where} = {value!r}: must be {what} ({unit})")
-    try:
-        number: float | int = int(value) if kind == "int" else float(value)
-    except (ValueError, OverflowError):
-        raise TaskParamError(f"{where} = {value!r}: must be {what} ({unit})") from None
-    if kind == "int" and isinstance(value, float) and number != value:
-        raise TaskParamError(f"{where} = {value!r}: must be {what}")
-    if not math.isfinite(number):
-        raise TaskParamError(f"{where} = {value!r}: must be finite")
-    lo, hi = spec.get("min"), spec.get("max")
-    if (lo is not None and number < lo) or (hi is not None and number > hi):
-        raise TaskParamError(f"{where} = {value!r}: must be in [{lo}, {hi}] {unit}")
-    return number
 
 
 def _points(values: Mapping[str, Any], specs: Mapping[str, Any]) -> list[tuple[str, float, float]]:
@@ -95,7 +56,8 @@ def check_task(catalog: Mapping[str, Any], task: str, params: Mapping[str, Any],
     unknown = [k for k in params if k not in specs]
     if unknown:
         raise TaskParamError(f"task '{task}': unknown parameter {unknown[0]!r}; valid: {', '.join(specs)}")
-    given = {k: _coerce(specs[k], v, f"task '{task}' parameter '{k}'") for k, v in params.items()}
+    given = {k: ParamSpec.from_json(specs[k]).coerce(v, f"task '{task}' parameter '{k}'")
+             for k, v in params.items()}
     if reach is not None:
         r_min, r_max = reach
         merged = {k: given.get(k, spec.get("default")) for k, spec in specs.items()}

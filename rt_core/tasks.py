@@ -12,7 +12,6 @@ one ended. Parameter values may be numbers or their text (as typed on a command 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -24,72 +23,11 @@ from numpy.typing import ArrayLike
 from rt_core import trajectory as tr
 from rt_core.model import forward_kinematics
 from rt_core.params import ItbotParams
+from rt_core.taskspec import ParamSpec, TaskError
 from rt_core.trajectory import Trajectory, TrajectoryError
 
 _SAME_POINT = 1e-9
 """A task's first sample within this (rad) of q_start needs no approach move."""
-
-
-class TaskError(ValueError):
-    """An unknown task or parameter, or a parameter value of the wrong type or out of range."""
-
-
-def _choice_key(value: Any) -> str | None:
-    """Text of a choice value; integers and integer text are written signed, so 1, "1", "+1" match."""
-    if isinstance(value, bool):
-        return None
-    if isinstance(value, int):
-        return f"{value:+d}"
-    if isinstance(value, str):
-        text = value.strip()
-        try:
-            return f"{int(text):+d}"
-        except ValueError:
-            return text
-    return None
-
-
-@dataclass(frozen=True)
-class ParamSpec:
-    """One task parameter: type "float" | "int" | "choice", default, unit, inclusive range, help."""
-
-    type: str
-    default: float | int | str
-    unit: str = "-"
-    min: float | None = None
-    max: float | None = None
-    help: str = ""
-    choices: tuple[str, ...] = ()
-
-    def coerce(self, value: Any, where: str) -> float | int | str:
-        """The checked value, or TaskError naming `where` (task and parameter)."""
-        if self.type == "choice":
-            key = _choice_key(value)
-            if key not in self.choices:
-                raise TaskError(f"{where} = {value!r}: must be one of {', '.join(self.choices)}")
-            return key
-        number = self._number(value, where)
-        if not math.isfinite(number):
-            raise TaskError(f"{where} = {value!r}: must be finite")
-        if (self.min is not None and number < self.min) or (self.max is not None and number > self.max):
-            raise TaskError(f"{where} = {value!r}: must be in [{self.min}, {self.max}] {self.unit}")
-        return number
-
-    def _number(self, value: Any, where: str) -> float | int:
-        kind = "a whole number" if self.type == "int" else "a number"
-        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
-            raise TaskError(f"{where} = {value!r}: must be {kind}")
-        try:
-            number = float(value) if self.type == "float" else int(value)
-        except (ValueError, OverflowError):
-            raise TaskError(f"{where} = {value!r}: must be {kind}") from None
-        if self.type == "int" and isinstance(value, float) and number != value:
-            raise TaskError(f"{where} = {value!r}: must be {kind}")
-        return number
-
-    def to_json(self) -> dict[str, Any]:
-        return {"type": self.type, "default": self.default, "unit": self.unit, "min": self.min,
-                "max": self.max, "choices": list(self.choices), "help": self.help}
 
 
 Builder = Callable[[dict[str, Any], ItbotParams, np.ndarray], Trajectory]
