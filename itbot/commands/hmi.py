@@ -1,10 +1,10 @@
 """`itbot hmi ACTION`: the supervisory client on the command line (docs/HMI.md).
 
 Actions: status, tasks, enable, disable, run TASK [--param k=v ...] [--wait], stop, estop, reset,
-gains, controller, monitor, record FILE, plot FILE. Options --endpoint, --telemetry-endpoint,
---timeout and --json go before or after the action. Exit status: 0 ok, 1 the daemon refused
-(error reply) or a waited-for task ended in FAULT/ESTOP, 2 bad arguments (here or the daemon's
-BAD_ARGS), 3 no daemon answered / no telemetry, 130 Ctrl-C. Nothing here imports numba.
+gains, controller, monitor, record FILE, plot FILE, web (browser dashboard). Options --endpoint,
+--telemetry-endpoint, --timeout and --json go before or after the action. Exit status: 0 ok, 1 the
+daemon refused (error reply) or a waited-for task ended in FAULT/ESTOP, 2 bad arguments (here or the
+daemon's BAD_ARGS), 3 no daemon answered / no telemetry, 130 Ctrl-C. Nothing here imports numba.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def _common_options(p: argparse.ArgumentParser, suppress: bool) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("hmi", help="supervisory client: status, tasks, monitor, record, plot",
+    p = sub.add_parser("hmi", help="supervisory client: status, tasks, monitor, record, plot, web",
                        description="Talk to a running RT daemon (start one with: itbot rt --plant virtual).")
     _common_options(p, suppress=False)
     acts = p.add_subparsers(dest="action", metavar="ACTION", required=True, parser_class=type(p))
@@ -78,6 +78,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     pl.add_argument("file", metavar="FILE", help="an .mcap recording")
     pl.add_argument("--out", default="out/plot", metavar="DIR", help="output directory (default out/plot)")
     pl.add_argument("--title", help="figure title (default: the file name)")
+    w = action("web", "browser dashboard: live plots, controls, an always-visible E-STOP (docs/WEB.md)")
+    w.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1: this computer only)")
+    w.add_argument("--port", type=int, default=8080, help="TCP port (default 8080; 0: any free port)")
+    w.add_argument("--allow-remote", action="store_true",
+                   help="allow a non-loopback --host; the dashboard has no login, prefer an SSH tunnel")
+    w.add_argument("--rate", type=float, default=50.0, metavar="HZ",
+                   help="plot points per second sent to the page, 1-100 (default 50)")
+    w.add_argument("--window", type=float, default=15.0, metavar="S",
+                   help="seconds of history in the plots, 2-120 (default 15)")
     p.set_defaults(handler=run)
 
 
@@ -327,6 +337,27 @@ def _plot(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _web(args: argparse.Namespace) -> int:
+    import json
+    import sys
+
+    from hmi.web.server import Dashboard, is_loopback_host, serve
+
+    dashboard = Dashboard(args.endpoint, args.telemetry_endpoint, host=args.host, port=args.port,
+                          allow_remote=args.allow_remote, rate=args.rate, window=args.window,
+                          timeout=args.timeout)
+    if not is_loopback_host(args.host):
+        print(f"warning: listening on {args.host}: anyone who can reach this port can move the robot",
+              file=sys.stderr)
+
+    def announce(url: str) -> None:
+        text = f"dashboard: {url}  (daemon {args.endpoint}; Ctrl-C quits)"
+        print(json.dumps({"url": url}) if args.json else text, flush=True)
+
+    return serve(dashboard, announce)
+
+
 ACTIONS = {"status": _status, "tasks": _tasks, "enable": _simple("enable"), "disable": _simple("disable"),
            "run": _run_task, "stop": _simple("stop"), "estop": _estop, "reset": _simple("reset"),
-           "gains": _gains, "controller": _controller, "monitor": _monitor, "record": _record, "plot": _plot}
+           "gains": _gains, "controller": _controller, "monitor": _monitor, "record": _record, "plot": _plot,
+           "web": _web}
