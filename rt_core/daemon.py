@@ -1,0 +1,560 @@
+"""The RT daemon: a 1 kHz loop around `rt_core.cycle.rt_cycle`, a command server and a telemetry publisher.
+
+Threads:
+- the main thread is the RT loop: `Pacer.wait` -> `plant.exchange(tau, sensors)` -> `rt_cycle` ->
+  `LoopStats` -> housekeeping (promote a staged task table, wake the command thread when the cycle
+  acknowledged something). It never touches ZeroMQ or msgpack.
+- `CommandServer` (REP) runs `RtDaemon.handle` on its own thread: domain checks (tasks are built
+  there, gains validated) happen before anything changes, then the command goes through the cycle's
+  mailbox and the thread waits, bounded by `ack_timeout_s`, for the cycle's acknowledgement, so the
+  reply says what really happened. Mode checks are made by the cycle, atomically at its boundary.
+- `TelemetryPublisher` (XPUB) ships the ring the cycle writes and `status_snapshot` every 100 ms.
+
+The plant is handed in (dependency inversion): the daemon never chooses a backend. docs/DAEMON.md
+describes running it; docs/STATE_MACHINE.md the states, faults and reset rules.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+import zmq
+
+from rt_core.control import (
+    K_KD,
+    K_KP,
+    O_QHAT,
+    PRESETS,
+    ControllerConfig,
+    ControllerConfigError,
+    preset,
+)
+from rt_core.cycle import (
+    ACK_INVALID_STATE,
+    ACK_OK,
+    CMD_DISABLE,
+    CMD_ENABLE,
+    CMD_MODES,
+    CMD_RESET,
+    CMD_SET_CONTROLLER,
+    CMD_SET_GAINS,
+    CMD_START,
+    CMD_STOP,
+    D_ACK_ID,
+    D_EST_INIT,
+    D_EST_N,
+    D_ESTOP_COUNT,
+    D_ESTOP_REQ,
+    D_ESTOP_SEQ,
+    D_FAULT,
+    D_FAULT_JOINT,
+    D_FAULT_LATER,
+    D_FAULT_LIMIT,
+    D_FAULT_SEEN,
+    D_FAULT_SEQ,
+    D_FAULT_VALUE,
+    D_FAULTS_TOTAL,
+    D_HB_ARMED,
+    D_HB_DEADLINE,
+    D_MODE,
+    D_REF_IDX,
+    D_SEQ,
+    D_T,
+    D_TASK,
+    R_BAD_TABLE,
+    R_CAUSE_PERSISTS,
+    R_JUST_LATCHED,
+    R_LATE,
+    R_MOVED,
+    R_NOT_SETTLED,
+    R_OUT_OF_LIMITS,
+    R_PLANT_NOT_ALIVE,
+    TORQUE_MODES,
+    Ack,
+    RtBuffers,
+    warm_up,
+)
+from rt_core.daemon_config import DaemonConfig
+from rt_core.jit import compile_notice
+from rt_core.pacer import LoopStats, Pacer, configure_realtime, freeze_gc, thaw_gc
+from rt_core.params import ItbotParams
+from rt_core.plant import Plant
+from rt_core.protocol import (
+    BAD_ARGS,
+    BUSY,
+    INVALID_STATE,
+    MAX_REQUEST_BYTES,
+    MODE_ESTOP,
+    MODE_NAMES,
+    PROTOCOL_VERSION,
+    REJECTED,
+    TIMEOUT,
+    Request,
+)
+from rt_core.safety import (
+    F_COUNT,
+    FAULT_MEANINGS,
+    FAULT_NAMES,
+    L_HB_TIMEOUT,
+    L_SETTLE_N,
+    SafetyConfig,
+    fault_message,
+)
+from rt_core.server import CommandRejected, CommandServer
+from rt_core.tasks import TaskError, build_task, task_catalog
+from rt_core.telemetry import TelemetryPublisher
+from rt_core.trajectory import TrajectoryError
+
+PHASES = ("exchange", "cycle", "housekeeping")
+WARMUP_EXCHANGES = 5
+
+
+class _Shutdown(Exception):
+    """Raised by the signal handler while the daemon is still starting (plant open, compile)."""
+
+
+def _plain_options(options: dict[str, Any]) -> dict[str, Any]:
+    """Plant options as plain values for get_config (objects such as ItbotParams by their type)."""
+    out = {}
+    for k, v in options.items():
+        plain = v is None or isinstance(v, (bool, int, float, str)) or (
+            isinstance(v, (list, tuple)) and all(isinstance(x, (int, float, str)) for x in v))
+        out[k] = v if plain else type(v).__name__
+    return out
+
+
+class RtDaemon:
+    """The daemon around one plant. `run()` blocks until `request_stop()`, a signal or `duration_s`;
+    the plant is opened inside `run()` and always closed (torque off) before it returns."""
+
+    def __init__(self, plant: Plant, params: ItbotParams, controller: ControllerConfig,
+                 safety: SafetyConfig | None = None, config: DaemonConfig | None = None, *,
+                 controller_label: str = "tuned", plant_options: dict[str, Any] | None = None,
+                 quiet: bool = False) -> None:
+        self.plant = plant
+        self.params = params
+        self.controller = controller
+        self.controller_label = controller_label
+        self.safety = safety or SafetyConfig()
+        self.config = config or DaemonConfig()
+        self.plant_options = dict(plant_options or {})
+        self.quiet = quiet
+        dt = params.timing.rt_dt
+        self.buffers = RtBuffers(params, controller, self.safety)
+        self.stats = LoopStats(dt, PHASES)
+        self.pacer = Pacer(dt, self.config.spin_s)
+        self.rt_report: dict[str, Any] = {}
+        self.server: CommandServer | None = None
+        self.publisher: TelemetryPublisher | None = None
+        self._context: zmq.Context | None = None
+        self._start_ns = time.perf_counter_ns()
+        self._stop_requested = False
+        self._running = False
+        self._closing = False
+        self._ack_event = threading.Event()
+        self._command_lock = threading.Lock()
+        self._cancelled_at: int | None = None  # cycle seq of the last withdrawn command
+        self._task_name: str | None = None
+        self._estop_reason: str | None = None
+        self._handlers: dict[str, Callable[[dict[str, Any]], Any]] = {
+            "status": lambda a: self.status_snapshot(),
+            "get_config": lambda a: self.config_snapshot(),
+            "heartbeat": self._heartbeat,
+            "enable": self._simple(CMD_ENABLE, "enable"),
+            "disable": self._simple(CMD_DISABLE, "disable"),
+            "start": self._start,
+            "stop": self._simple(CMD_STOP, "stop"),
+            "estop": self._estop,
+            "reset": self._reset,
+            "set_gains": self._set_gains,
+            "set_controller": self._set_controller,
+        }
+
+    # ---------------------------------------------------------------- lifecycle
+
+    def now(self) -> float:
+        """Daemon time (s since construction, monotonic): the clock of telemetry `t` and the deadman."""
+        return (time.perf_counter_ns() - self._start_ns) * 1e-9
+
+    def request_stop(self) -> None:
+        """Ask the loop to end after the current cycle (thread- and signal-safe)."""
+        self._stop_requested = True
+
+    @property
+    def running(self) -> bool:
+        return self._running
+
+    def bind(self) -> None:
+        """Create the ZeroMQ context and bind both sockets (a busy port raises here, before the plant
+        is opened); the server and publisher threads start serving at once."""
+        if self._context is not None:
+            return
+        self._context = zmq.Context()
+        self.server = CommandServer(self, self.config.command_endpoint, context=self._context)
+        self.publisher = TelemetryPublisher(self.buffers.ring, self.buffers.ring_seq, self.status_snapshot,
+                                            self.config.telemetry_endpoint, context=self._context,
+                                            status_interval=self.config.status_interval_s, clock=self.now)
+        try:
+            self.server.start()
+            self.publisher.start()
+        except BaseException:
+            self._close_sockets()
+            raise
+
+    def run(self, duration_s: float | None = None) -> dict[str, Any]:
+        """Bind, open the plant, warm up, go real-time and loop; returns the final loop statistics."""
+        main = threading.current_thread() is threading.main_thread()
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+        try:
+            self.bind()
+            self._start_plant()
+            c = self.config
+            self.rt_report = configure_realtime(c.priority, c.cpu, c.lock_memory, c.switch_interval_s)
+            self.rt_report["gc_freeze"] = {"requested": True, "applied": True,
+                                           "detail": "frozen {frozen_objects} objects, collector off".format(
+                                               **freeze_gc())}
+            self._banner()
+            if not self._stop_requested:
+                self._loop(duration_s)
+        except _Shutdown:
+            pass
+        finally:
+            self._closing = True
+            self._running = False
+            self.plant.close()
+            self._close_sockets()
+            thaw_gc()
+            for s, handler in old.items():
+                signal.signal(s, handler)
+        summary = self.stats.snapshot()
+        if not self.quiet:
+            print(f"[itbot rt] stopped: {summary['cycles']} cycles, {summary['missed']} missed deadlines, "
+                  f"lateness p50 {summary['lateness_p50_us']:.0f} us p99 {summary['lateness_p99_us']:.0f} us "
+                  f"max {summary['lateness_max_us']:.0f} us; torque off", file=sys.stderr, flush=True)
+        return summary
+
+    def _on_signal(self, signum: int, frame: object) -> None:
+        self._stop_requested = True
+        if not (self._running or self._closing):
+            raise _Shutdown
+
+    def _start_plant(self) -> None:
+        with compile_notice(f"{self.plant.kind} plant", self.quiet):
+            self.plant.open()
+        with compile_notice("RT cycle", self.quiet):
+            warm_up(self.buffers)
+            scratch = self.buffers.sens.copy()
+            for _ in range(WARMUP_EXCHANGES):  # first exchanges are slow (connections, caches)
+                self.plant.exchange(np.zeros(2), scratch)
+
+    def _close_sockets(self) -> None:
+        for part in (self.server, self.publisher):
+            if part is not None:
+                try:
+                    part.stop()
+                except RuntimeError as exc:
+                    print(f"[itbot rt] warning: {exc}", file=sys.stderr)
+        if self._context is not None:
+            self._context.term()
+            self._context = None
+
+    def _banner(self) -> None:
+        if self.quiet:
+            return
+        opts = ", ".join(f"{k}={v}" for k, v in _plain_options(self.plant_options).items()) or "defaults"
+        lines = [f"plant {self.plant.kind} ({opts})",
+                 f"commands {self.server.endpoint}   telemetry {self.publisher.endpoint}",
+                 f"controller {self.controller.kind} ({self.controller_label}), period "
+                 f"{self.params.timing.rt_dt * 1e3:g} ms"]
+        for step, r in self.rt_report.items():
+            lines.append(f"  {step:<16} {'applied' if r['applied'] else 'not applied':<12} {r['detail']}")
+        lines.append("running; SIGINT/SIGTERM stops (torque off)")
+        print("\n".join(f"[itbot rt] {line}" for line in lines), file=sys.stderr, flush=True)
+
+    def _loop(self, duration_s: float | None) -> None:
+        b = self.buffers
+        D, sens, tau = b.D, b.sens, b.tau
+        plant, stats, pacer = self.plant, self.stats, self.pacer
+        clock = time.perf_counter_ns
+        start = self._start_ns
+        event = self._ack_event
+        seen = (D[D_ACK_ID], D[D_ESTOP_COUNT])
+        prev = 0
+        exec_ns = 0
+        end_ns = None
+        self._running = True
+        pacer.start()
+        if duration_s is not None:
+            end_ns = pacer.start_ns + int(duration_s * 1e9)
+        while not self._stop_requested:
+            late = pacer.wait()
+            t0 = clock()
+            plant.exchange(tau, sens)
+            t1 = clock()
+            b.cycle((t0 - start) * 1e-9, late, t0 - prev if prev else 0, exec_ns)
+            t2 = clock()
+            stats.record(late)
+            stats.record_phase(0, t1 - t0)
+            stats.record_phase(1, t2 - t1)
+            promoted = b.promote()
+            now_seen = (D[D_ACK_ID], D[D_ESTOP_COUNT])
+            if promoted or now_seen != seen:
+                seen = now_seen
+                event.set()
+            if end_ns is not None and t0 >= end_ns:
+                break
+            t3 = clock()
+            stats.record_phase(2, t3 - t2)
+            exec_ns = t3 - t0
+            prev = t0
+
+    # ---------------------------------------------------------------- status and configuration
+
+    def status_snapshot(self) -> dict[str, Any]:
+        """Mode, fault record, controller, task, loop statistics, publisher counters (plain values)."""
+        d = self.buffers.D.copy()
+        mode = int(d[D_MODE])
+        code = int(d[D_FAULT])
+        seen = int(d[D_FAULT_SEEN])
+        names = [FAULT_NAMES[code]] if code else []
+        names += [FAULT_NAMES[c] for c in range(1, F_COUNT) if seen >> c & 1 and c != code]
+        if mode == MODE_ESTOP:
+            names.append("ESTOP")
+        fault = None
+        if code:
+            fault = {"code": FAULT_NAMES[code], "joint": int(d[D_FAULT_JOINT]),
+                     "value": float(d[D_FAULT_VALUE]), "limit": float(d[D_FAULT_LIMIT]),
+                     "seq": int(d[D_FAULT_SEQ]), "later": int(d[D_FAULT_LATER]),
+                     "message": self.fault_text(d)}
+        K = self.buffers.K
+        L = self.buffers.L
+        active = self.buffers.active[1]
+        loop = self.stats.snapshot()
+        loop["skipped"] = self.pacer.skipped
+        return {
+            "t": self.now(), "seq": int(d[D_SEQ]), "mode": MODE_NAMES.get(mode, str(mode)), "mode_code": mode,
+            "faults": names, "fault": fault, "faults_total": int(d[D_FAULTS_TOTAL]),
+            "estop": {"count": int(d[D_ESTOP_COUNT]), "seq": int(d[D_ESTOP_SEQ]),
+                      "reason": self._estop_reason},
+            "estimator_ready": bool(d[D_EST_INIT] and d[D_EST_N] >= L[L_SETTLE_N]),
+            "controller": self.controller.kind, "controller_label": self.controller_label,
+            "gains": {"kp": [float(K[K_KP]), float(K[K_KP + 1])], "kd": [float(K[K_KD]), float(K[K_KD + 1])]},
+            "task": self._task_name if d[D_TASK] else None,
+            "task_progress": [int(d[D_REF_IDX]), int(active.shape[0])] if d[D_TASK] else None,
+            "heartbeat": {"armed": bool(d[D_HB_ARMED]), "timeout_s": float(L[L_HB_TIMEOUT]),
+                          "remaining_s": float(d[D_HB_DEADLINE] - d[D_T]) if d[D_HB_ARMED] else None},
+            "loop": loop, "running": self._running,
+            "plant": {"kind": self.plant.kind, **self.plant.stats()},
+            "commands": self.server.stats() if self.server is not None else {},
+            "telemetry": self.publisher.stats() if self.publisher is not None else {},
+        }
+
+    @staticmethod
+    def fault_text(d: np.ndarray) -> str:
+        """The latched fault of state vector `d` as text ("" when none)."""
+        code = int(d[D_FAULT])
+        if not code:
+            return ""
+        return fault_message(code, int(d[D_FAULT_JOINT]), float(d[D_FAULT_VALUE]), float(d[D_FAULT_LIMIT]))
+
+    def config_snapshot(self) -> dict[str, Any]:
+        """get_config: parameters, controller, safety, daemon settings, tasks, endpoints, plant."""
+        return {
+            "protocol": PROTOCOL_VERSION, "params": asdict(self.params),
+            "controller": {**asdict(self.controller), "label": self.controller_label},
+            "safety": asdict(self.safety), "daemon": asdict(self.config), "tasks": task_catalog(),
+            "endpoints": {"command": self.server.endpoint if self.server else None,
+                          "telemetry": self.publisher.endpoint if self.publisher else None},
+            "limits": {"max_request_bytes": MAX_REQUEST_BYTES},
+            "plant": {"kind": self.plant.kind, "options": _plain_options(self.plant_options)},
+            "faults": {FAULT_NAMES[c]: m for c, m in FAULT_MEANINGS.items()},
+        }
+
+    # ---------------------------------------------------------------- commands (server thread)
+
+    def handle(self, request: Request) -> Any:
+        """CommandHandler: one validated request -> plain result, or CommandRejected."""
+        return self._handlers[request.cmd](request.args)
+
+    def _mode(self) -> int:
+        return int(self.buffers.D[D_MODE])
+
+    def _wait(self, ready: Callable[[], Any]) -> Any:
+        """Poll `ready()` (woken by the RT loop) until it returns something or ack_timeout_s passes."""
+        deadline = time.monotonic() + self.config.ack_timeout_s
+        while True:
+            result = ready()
+            if result is not None:
+                return result
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self._ack_event.wait(min(remaining, 0.002))
+            self._ack_event.clear()
+
+    def _submit(self, name: str, cmd: int, arg0: float = 0.0, arg1: float = 0.0,
+                stage: Callable[[], None] | None = None) -> Ack:
+        """Post `cmd` to the cycle's mailbox and wait for its acknowledgement; raises CommandRejected
+        for INVALID_STATE / REJECTED / BUSY / TIMEOUT."""
+        if not self._running:
+            raise CommandRejected(BUSY, "the RT loop is not running (starting up or shutting down)")
+        if not self._command_lock.acquire(blocking=False):
+            raise CommandRejected(BUSY, "another command is being applied")
+        b = self.buffers
+        try:
+            seq = int(b.D[D_SEQ])
+            if self._cancelled_at is not None and seq <= self._cancelled_at + 1:
+                raise CommandRejected(BUSY, "a withdrawn command may still be in the RT cycle; retry")
+            self._cancelled_at = None
+            if not b.mailbox_empty:
+                raise CommandRejected(BUSY, "a previous command is still pending")
+            if stage is not None:
+                stage()
+            self._ack_event.clear()
+            cid = b.post(cmd, arg0, arg1)
+            ack = self._wait(lambda: b.ack(cid))
+            if ack is None:
+                b.cancel()
+                self._cancelled_at = int(b.D[D_SEQ])
+                ack = b.ack(cid)
+            if ack is None:
+                ms = self.config.ack_timeout_s * 1e3
+                raise CommandRejected(TIMEOUT, f"the RT loop did not take '{name}' within {ms:.0f} ms; "
+                                      "it was withdrawn, check status")
+        finally:
+            self._command_lock.release()
+        if ack.code == ACK_INVALID_STATE:
+            modes = ", ".join(MODE_NAMES[m] for m in CMD_MODES[cmd])
+            raise CommandRejected(INVALID_STATE, f"'{name}' is not accepted in mode "
+                                  f"{MODE_NAMES.get(ack.mode, ack.mode)} (only in {modes})")
+        if ack.code != ACK_OK:
+            raise CommandRejected(REJECTED, f"'{name}' refused: {self._reason(ack)}")
+        return ack
+
+    def _reason(self, ack: Ack) -> str:
+        """Why the cycle refused a command, in words."""
+        j, v, lim = ack.joint, ack.value, ack.limit
+        if ack.reason == R_NOT_SETTLED:
+            return (f"the estimator has {v:.0f} of the {lim:.0f} fresh samples it needs after start-up or "
+                    "reset; retry shortly")
+        if ack.reason == R_PLANT_NOT_ALIVE:
+            return (f"the plant has delivered {v:.0f} fresh samples since it was last silent; {lim:.0f} "
+                    "needed")
+        if ack.reason == R_CAUSE_PERSISTS:
+            return f"the cause persists: {FAULT_NAMES[int(v)]} still trips ({FAULT_MEANINGS[int(v)]})"
+        if ack.reason == R_JUST_LATCHED:
+            return f"{FAULT_NAMES[int(v)]} was latched in the same cycle; read status, then reset again"
+        if ack.reason == R_LATE:
+            return f"the RT loop is still missing its deadlines ({v:.0f} in a row)"
+        if ack.reason == R_OUT_OF_LIMITS:
+            return (f"joint {j} at {v:+.4f} rad is beyond its soft limit {lim:+.4f} rad; move it back inside "
+                    "by hand")
+        if ack.reason == R_MOVED:
+            return (f"joint {j} moved {v:+.4f} rad since the task was planned (tolerance {lim:.4f} rad); "
+                    "start it again")
+        if ack.reason == R_BAD_TABLE:
+            return "the staged reference table is empty or malformed"
+        return f"reason {ack.reason}"
+
+    def _result(self, ack: Ack, **extra: Any) -> dict[str, Any]:
+        return {"mode": MODE_NAMES.get(ack.mode, str(ack.mode)), "seq": ack.seq, **extra}
+
+    def _simple(self, cmd: int, name: str) -> Callable[[dict[str, Any]], Any]:
+        return lambda args: self._result(self._submit(name, cmd))
+
+    def _start(self, args: dict[str, Any]) -> dict[str, Any]:
+        mode = self._mode()
+        if mode not in CMD_MODES[CMD_START]:
+            raise CommandRejected(INVALID_STATE, f"'start' is not accepted in mode {MODE_NAMES[mode]} "
+                                  "(only in ENABLED)")
+        b = self.buffers
+        q_start = b.out[O_QHAT:O_QHAT + 2].copy()
+        try:
+            traj = build_task(args["task"], args.get("params"), self.params, q_start,
+                              allow_limits_lifted=self.config.allow_limits_lifted)
+        except (TaskError, TrajectoryError) as exc:
+            raise CommandRejected(BAD_ARGS, str(exc)) from None
+        table = traj.ref_array()
+        # the command names the table by its serial: the cycle starts only the table it was handed
+        ack = self._submit("start", CMD_START, b.staged[0] + 1.0, float(traj.limits_lifted),
+                           stage=lambda: b.stage_task(table))
+        self._task_name = args["task"]
+        return self._result(ack, task=args["task"], duration=traj.duration, samples=len(traj),
+                            limits_lifted=traj.limits_lifted)
+
+    def _estop(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Never queued behind other commands: a flag the next cycle reads."""
+        D = self.buffers.D
+        before = D[D_ESTOP_COUNT]
+        self._ack_event.clear()
+        received = int(D[D_SEQ])
+        D[D_ESTOP_REQ] = 1.0  # adjacent to the read: the flag is set at cycle `received`
+        if "reason" in args:
+            self._estop_reason = args["reason"]
+        taken = self._wait(lambda: True if D[D_ESTOP_COUNT] > before else None)
+        if taken is None:
+            ms = self.config.ack_timeout_s * 1e3
+            raise CommandRejected(TIMEOUT, f"e-stop flag set at cycle {received}; the RT loop did not take "
+                                  f"it within {ms:.0f} ms; it stays set")
+        latched = int(D[D_ESTOP_SEQ])
+        return {"mode": MODE_NAMES[self._mode()], "received_seq": received, "latched_seq": latched,
+                "latency_cycles": latched - received}
+
+    def _reset(self, args: dict[str, Any]) -> dict[str, Any]:
+        cleared = self.fault_text(self.buffers.D.copy()) or ("ESTOP" if self._mode() == MODE_ESTOP else "")
+        ack = self._submit("reset", CMD_RESET)
+        self._estop_reason = None
+        return self._result(ack, cleared=cleared)
+
+    def _heartbeat(self, args: dict[str, Any]) -> dict[str, Any]:
+        """Liveness; with deadman=arm it arms (and later heartbeats refresh) the deadman."""
+        D = self.buffers.D
+        timeout = self.safety.heartbeat_timeout
+        deadman = args.get("deadman")
+        if deadman == "disarm":
+            D[D_HB_ARMED] = 0.0
+        elif deadman == "arm" or D[D_HB_ARMED]:
+            D[D_HB_DEADLINE] = self.now() + timeout
+            D[D_HB_ARMED] = 1.0
+        return {"protocol": PROTOCOL_VERSION, "t": self.now(),
+                "deadman": {"armed": bool(D[D_HB_ARMED]), "timeout_s": timeout}}
+
+    def _apply_controller(self, name: str, cmd: int, config: ControllerConfig, label: str) -> Ack:
+        ack = self._submit(name, cmd, stage=lambda: self.buffers.stage_controller(config))
+        self.controller = config
+        self.controller_label = label
+        return ack
+
+    def _set_gains(self, args: dict[str, Any]) -> dict[str, Any]:
+        changes = {k: tuple(args[k]) for k in ("kp", "kd") if k in args}
+        try:
+            config = self.controller.with_changes(**changes)
+        except ControllerConfigError as exc:
+            raise CommandRejected(BAD_ARGS, str(exc)) from None
+        label = self.controller_label if self.controller_label.endswith("(modified)") else \
+            f"{self.controller_label} (modified)"
+        ack = self._apply_controller("set_gains", CMD_SET_GAINS, config, label)
+        ramp = self.safety.gain_ramp_time if ack.mode in TORQUE_MODES else 0.0
+        return self._result(ack, kp=list(config.kp), kd=list(config.kd), ramp_s=ramp)
+
+    def _set_controller(self, args: dict[str, Any]) -> dict[str, Any]:
+        name, cov = args.get("preset"), args.get("covariances")
+        for n in (name, cov):
+            if n is not None and n not in PRESETS:
+                raise CommandRejected(BAD_ARGS, f"unknown controller preset {n!r}; "
+                                      f"valid: {', '.join(PRESETS)}")
+        base = preset(name) if name else self.controller
+        config = base.with_covariances_of(PRESETS[cov]) if cov else base
+        config = config.with_changes(kind=args["kind"])
+        label = (name or self.controller_label) + (f" + {cov} covariances" if cov else "")
+        ack = self._apply_controller("set_controller", CMD_SET_CONTROLLER, config, label)
+        return self._result(ack, kind=config.kind, preset=name, covariances=cov,
+                            kp=list(config.kp), kd=list(config.kd))
+

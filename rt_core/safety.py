@@ -1,0 +1,210 @@
+"""Safety limits of the RT daemon and the fault codes its compiled cycle latches.
+
+`SafetyConfig` is frozen and validated (units in the field metadata, defaults documented in
+docs/STATE_MACHINE.md). `pack_limits` turns it, with the machine parameters, into the flat vector L
+(layout `L_*`) that `rt_core.cycle.rt_cycle` reads; the cycle stores faults as integer codes
+(`F_*`) with a joint and a value, and `fault_message` turns those into the text status shows,
+e.g. "FOLLOWING_ERROR: joint 2 error 0.0712 rad exceeds 0.0500 rad".
+
+The codes are numbered in the order the cycle evaluates its checks, root causes first (a dead plant
+also makes the estimate drift, a drifting estimate also makes a following error): when several checks
+trip in the same cycle, the first one is the fault that is kept.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from rt_core.params import ItbotParams
+from rt_core.trajectory import START_TOL
+
+# ------------------------------------------------------------------ fault codes (kernel integers)
+F_NONE = 0
+F_PLANT_FAULT = 1  # SENS_FAULT != 0 or a drive status word with the CiA 402 fault bit
+F_PLANT_SILENT = 2  # no fresh sample for silence_cycles consecutive cycles
+F_SENSOR_INVALID = 3  # a fresh sample with a non-finite joint angle
+F_ESTIMATOR = 4  # non-finite estimate or torque request
+F_INNOVATION = 5  # |z - theta_hat-| above innovation_counts hall counts
+F_DEADLINE = 6  # missed_deadlines consecutive cycles late by more than one period
+F_HEARTBEAT = 7  # the armed HMI deadman was not refreshed in time
+F_JOINT_LIMIT = 8  # estimated angle beyond the joint range widened by position_margin
+F_VELOCITY = 9  # |dq_hat| above dq_max + velocity_margin
+F_FOLLOWING = 10  # |q_ref - q_hat| above following_error
+F_SATURATION = 11  # torque saturated for saturation_cycles consecutive cycles
+F_COUNT = 12
+
+FAULT_NAMES = ("NONE", "PLANT_FAULT", "PLANT_SILENT", "SENSOR_INVALID", "ESTIMATOR_INVALID", "INNOVATION",
+               "DEADLINE_MISSED", "HEARTBEAT_LOST", "JOINT_LIMIT", "VELOCITY_LIMIT", "FOLLOWING_ERROR",
+               "TORQUE_SATURATION")
+FAULT_CODES = {name: code for code, name in enumerate(FAULT_NAMES)}
+TORQUE_CHECKS = frozenset({F_DEADLINE, F_JOINT_LIMIT, F_VELOCITY, F_FOLLOWING, F_SATURATION})
+"""Checks that only run while torque is on (ENABLED, RUNNING, STOPPING); the others always run."""
+
+FAULT_MEANINGS = {
+    F_PLANT_FAULT: "the plant reports a fault: SENS_FAULT != 0 (setpoint rejected, drive, sensor) or a "
+                   "drive status word with the fault bit 0x0008",
+    F_PLANT_SILENT: "no fresh sample from the plant for `silence_cycles` consecutive cycles",
+    F_SENSOR_INVALID: "a fresh sample carries a non-finite joint angle",
+    F_ESTIMATOR: "the estimate (angle, velocity, disturbance) or the torque request is not finite",
+    F_INNOVATION: "a measured angle differs from the predicted one by more than `innovation_counts` hall "
+                  "counts (lost counts, a slipping coupling, a wrong model)",
+    F_DEADLINE: "`missed_deadlines` consecutive cycles started more than one period late",
+    F_HEARTBEAT: "a client armed the deadman and sent no heartbeat for `heartbeat_timeout`",
+    F_JOINT_LIMIT: "estimated angle outside the joint range of the parameters widened by `position_margin`",
+    F_VELOCITY: "estimated speed above dq_max of the parameters plus `velocity_margin`",
+    F_FOLLOWING: "|q_ref - q_hat| above `following_error`",
+    F_SATURATION: "the torque request was limited for `saturation_cycles` consecutive cycles",
+}
+
+# ------------------------------------------------------------------ limits vector L (read by the kernel)
+L_QMIN = 0  # 2: soft lower joint limits (rad)
+L_QMAX = 2  # 2: soft upper joint limits (rad)
+L_DQMAX = 4  # 2: speed limits (rad/s)
+L_FOLLOW = 6  # 2: following-error limits (rad)
+L_INNOV = 8  # 2: innovation limits (rad)
+L_SAT_N = 10  # cycles of sustained saturation
+L_SILENT_N = 11  # consecutive stale cycles
+L_MISS_N = 12  # consecutive missed deadlines
+L_DT = 13  # RT period (s)
+L_PERIOD_NS = 14  # RT period (ns): a cycle later than this missed its deadline
+L_DECEL = 15  # smooth-stop deceleration limit (rad/s^2)
+L_STOP_MIN = 16  # shortest smooth stop (s)
+L_SETTLE_N = 17  # fresh samples the estimator needs before enable
+L_ALIVE_N = 18  # fresh samples since the plant was last silent that make it "alive" (enable, reset)
+L_START_TOL = 19  # largest distance (rad) between a task's first sample and the estimate at start
+L_HOLD_SPEED = 20  # enable above this speed (rad/s) first stops smoothly
+L_RAMP_N = 21  # cycles over which gain changes are ramped (0 = at once)
+L_HB_TIMEOUT = 22  # deadman timeout (s)
+L_SIZE = 23
+
+
+class SafetyConfigError(ValueError):
+    """A safety configuration that cannot be used; the message names the field, value and rule."""
+
+
+def _f(default: Any, unit: str, lo: float, hi: float, doc: str, integer: bool = False,
+       lo_open: bool = False) -> Any:
+    return field(default=default, metadata={"unit": unit, "lo": lo, "hi": hi, "doc": doc, "integer": integer,
+                                            "lo_open": lo_open})
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Every limit the RT cycle enforces (SI units; ranges are what validation accepts)."""
+
+    position_margin: float = _f(0.05, "rad", 0.0, 0.5, "soft joint limits = params range widened by this")
+    velocity_margin: float = _f(0.5, "rad/s", 0.0, 10.0, "speed limit = params dq_max plus this")
+    following_error: float = _f(0.05, "rad", 0.001, 1.0, "largest |q_ref - q_hat| per joint")
+    saturation_cycles: int = _f(200, "cycles", 1, 100000, "torque limited this many cycles in a row",
+                                integer=True)
+    innovation_counts: float = _f(25.0, "counts", 1.0, 10000.0,
+                                  "largest |innovation| in hall counts of the joint")
+    silence_cycles: int = _f(20, "cycles", 1, 100000, "consecutive cycles without a fresh sample",
+                             integer=True)
+    missed_deadlines: int = _f(20, "cycles", 1, 100000, "consecutive missed deadlines (Franka: 20)",
+                               integer=True)
+    heartbeat_timeout: float = _f(0.5, "s", 0.05, 60.0, "deadman timeout once a client armed it")
+    stop_deceleration: float = _f(5.0, "rad/s^2", 0.1, 1000.0, "peak deceleration of a smooth stop")
+    stop_min_time: float = _f(0.05, "s", 0.001, 10.0, "shortest smooth stop", lo_open=True)
+    settle_time: float = _f(0.1, "s", 0.0, 10.0, "estimator data needed before enable")
+    alive_cycles: int = _f(10, "cycles", 1, 10000, "fresh samples since the plant was last silent, "
+                           "required by enable and reset", integer=True)
+    start_tolerance: float = _f(START_TOL, "rad", 1e-4, 0.1,
+                                "largest move between planning a task and starting it")
+    hold_speed: float = _f(0.05, "rad/s", 0.0, 10.0, "enable while faster than this stops smoothly first")
+    gain_ramp_time: float = _f(0.2, "s", 0.0, 10.0, "set_gains / set_controller ramp the gains over this")
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            m = f.metadata
+            where = f"[safety] {f.name} = {value!r}"
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise SafetyConfigError(f"{where}: must be a number ({m['unit']})")
+            if m["integer"]:
+                if isinstance(value, float) and not value.is_integer():
+                    raise SafetyConfigError(f"{where}: must be a whole number of {m['unit']}")
+                object.__setattr__(self, f.name, int(value))
+            else:
+                object.__setattr__(self, f.name, float(value))
+            value = getattr(self, f.name)
+            low_ok = value > m["lo"] if m["lo_open"] else value >= m["lo"]
+            if not (math.isfinite(value) and low_ok and value <= m["hi"]):
+                bracket = "(" if m["lo_open"] else "["
+                raise SafetyConfigError(f"{where}: must be in {bracket}{m['lo']:g}, {m['hi']:g}] {m['unit']}")
+
+    @classmethod
+    def from_mapping(cls, values: dict[str, Any]) -> SafetyConfig:
+        """From a TOML [safety] table; unknown keys are an error listing the valid ones."""
+        valid = {f.name for f in fields(cls)}
+        for key in values:
+            if key not in valid:
+                raise SafetyConfigError(f"unknown key [safety] {key}; valid: {', '.join(sorted(valid))}")
+        return cls(**values)
+
+
+def pack_limits(safety: SafetyConfig, params: ItbotParams) -> np.ndarray:
+    """The limits vector L (layout L_*) of `safety` on the machine `params`."""
+    r = params.robot
+    dt = params.timing.rt_dt
+    L = np.zeros(L_SIZE)
+    m = safety.position_margin
+    L[L_QMIN:L_QMIN + 2] = (r.q1_min - m, r.q2_min - m)
+    L[L_QMAX:L_QMAX + 2] = (r.q1_max + m, r.q2_max + m)
+    L[L_DQMAX:L_DQMAX + 2] = (r.dq1_max + safety.velocity_margin, r.dq2_max + safety.velocity_margin)
+    L[L_FOLLOW:L_FOLLOW + 2] = safety.following_error
+    L[L_INNOV:L_INNOV + 2] = [safety.innovation_counts * j.rad_per_count for j in params.joints]
+    L[L_SAT_N] = safety.saturation_cycles
+    L[L_SILENT_N] = safety.silence_cycles
+    L[L_MISS_N] = safety.missed_deadlines
+    L[L_DT] = dt
+    L[L_PERIOD_NS] = round(dt * 1e9)
+    L[L_DECEL] = safety.stop_deceleration
+    L[L_STOP_MIN] = safety.stop_min_time
+    L[L_SETTLE_N] = math.ceil(safety.settle_time / dt)
+    L[L_ALIVE_N] = safety.alive_cycles
+    L[L_START_TOL] = safety.start_tolerance
+    L[L_HOLD_SPEED] = safety.hold_speed
+    L[L_RAMP_N] = round(safety.gain_ramp_time / dt)
+    L[L_HB_TIMEOUT] = safety.heartbeat_timeout
+    return L
+
+
+def _where(joint: int) -> str:
+    return f"joint {joint} " if joint else ""
+
+
+def fault_message(code: int, joint: int, value: float, limit: float) -> str:
+    """The status text of a fault the cycle latched: name, joint and value against the limit."""
+    name = FAULT_NAMES[code] if 0 <= code < F_COUNT else f"FAULT_{code}"
+    j = _where(joint)
+    if code == F_PLANT_FAULT:
+        detail = (f"{j}drive status word 0x{int(value):04x} has the fault bit 0x0008" if joint
+                  else f"plant fault code {value:g} (1 setpoint rejected, 2 drive, 3 sensor)")
+    elif code == F_PLANT_SILENT:
+        detail = f"no fresh sample from the plant for {value:.0f} consecutive cycles (limit {limit:.0f})"
+    elif code == F_SENSOR_INVALID:
+        detail = f"{j}angle reading {value} is not finite"
+    elif code == F_ESTIMATOR:
+        detail = f"{j}estimate or torque request is not finite ({value})"
+    elif code == F_INNOVATION:
+        detail = f"{j}innovation {value:+.4f} rad exceeds {limit:.4f} rad"
+    elif code == F_DEADLINE:
+        detail = f"{value:.0f} consecutive missed deadlines (limit {limit:.0f})"
+    elif code == F_HEARTBEAT:
+        detail = f"no heartbeat for {value:.3f} s (deadman {limit:.3f} s)"
+    elif code == F_JOINT_LIMIT:
+        detail = f"{j}position {value:+.4f} rad beyond its soft limit {limit:+.4f} rad"
+    elif code == F_VELOCITY:
+        detail = f"{j}velocity {value:+.4f} rad/s exceeds {limit:.4f} rad/s"
+    elif code == F_FOLLOWING:
+        detail = f"{j}error {abs(value):.4f} rad exceeds {limit:.4f} rad"
+    elif code == F_SATURATION:
+        detail = f"{j}torque saturated for {value:.0f} consecutive cycles (limit {limit:.0f})"
+    else:
+        detail = f"{j}value {value} limit {limit}"
+    return f"{name}: {detail}"

@@ -1,0 +1,590 @@
+"""The compiled RT cycle in-process, driven with synthetic sensor vectors (plain NumPy, no threads, no
+sockets): safety checks, latching, reset rules, smooth stop, e-stop, mailbox semantics."""
+
+import math
+
+import numpy as np
+import pytest
+
+from rt_core import cycle as C
+from rt_core.control import K_KP, O_DQHAT, O_QHAT, ControllerConfig
+from rt_core.dfk import S_X
+from rt_core.params import DEFAULT_PARAMS
+from rt_core.plant import (
+    SENS_COUNT1,
+    SENS_FAULT,
+    SENS_FRESH,
+    SENS_Q1,
+    SENS_STATUS1,
+    SENS_T,
+    STATUS_FAULT,
+    STATUS_OPERATION_ENABLED,
+)
+from rt_core.protocol import MODE_ENABLED, MODE_ESTOP, MODE_FAULT, MODE_IDLE, MODE_RUNNING, MODE_STOPPING
+from rt_core.safety import (
+    F_DEADLINE,
+    F_ESTIMATOR,
+    F_FOLLOWING,
+    F_HEARTBEAT,
+    F_INNOVATION,
+    F_JOINT_LIMIT,
+    F_PLANT_FAULT,
+    F_PLANT_SILENT,
+    F_SATURATION,
+    F_SENSOR_INVALID,
+    F_VELOCITY,
+    FAULT_NAMES,
+    SafetyConfig,
+    SafetyConfigError,
+    fault_message,
+)
+from rt_core.telemetry import T_FAULT, T_MODE, T_TAU1
+from rt_core.trajectory import min_jerk_joint
+
+P = DEFAULT_PARAMS
+DT = P.timing.rt_dt
+RPC = np.array([j.rad_per_count for j in P.joints])
+HOME = (0.3, 0.9)  # rad: well inside the limits, gravity-loaded
+LOOSE = dict(following_error=1.0, innovation_counts=10000.0, velocity_margin=10.0, position_margin=0.5,
+             saturation_cycles=100000, silence_cycles=100000, missed_deadlines=100000)
+
+
+class Harness:
+    """One RtBuffers and a synthetic plant: the measured angles are `q` (quantised like hall counts),
+    at rest unless a test moves them, or following the reference (`track=True`)."""
+
+    def __init__(self, safety=None, controller=None, q=HOME):
+        self.b = C.RtBuffers(P, controller or ControllerConfig(), safety or SafetyConfig())
+        self.q = np.array(q, dtype=float)
+        self.fresh = True
+        self.track = False
+        self.late_ns = 0
+        self.t = 0.0
+        self.override = {}  # sensor slot -> value, applied after the synthetic sample
+
+    @property
+    def D(self):
+        return self.b.D
+
+    @property
+    def mode(self):
+        return int(self.D[C.D_MODE])
+
+    @property
+    def seq(self):
+        return int(self.D[C.D_SEQ])
+
+    def fill(self):
+        s = self.b.sens
+        s[SENS_FRESH] = 1.0 if self.fresh else 0.0
+        if self.fresh:
+            counts = np.floor(self.q / RPC)
+            s[SENS_COUNT1:SENS_COUNT1 + 2] = counts
+            s[SENS_Q1:SENS_Q1 + 2] = (counts + 0.5) * RPC
+            s[SENS_STATUS1:SENS_STATUS1 + 2] = STATUS_OPERATION_ENABLED
+            s[SENS_FAULT] = 0.0
+            s[SENS_T] = self.t
+        for k, v in self.override.items():
+            s[k] = v
+
+    def step(self, n=1, dq=(0.0, 0.0)):
+        """n cycles; the synthetic arm moves at dq (rad/s) unless it tracks the reference."""
+        for _ in range(n):
+            self.fill()
+            self.b.cycle(self.t, self.late_ns, 1_000_000, 0)
+            self.b.promote()
+            self.t += DT
+            if self.track:
+                self.q = self.D[[C.D_REF, C.D_REF + 3]].copy()
+            else:
+                self.q = self.q + np.asarray(dq) * DT
+
+    def command(self, cmd, arg0=0.0, arg1=0.0):
+        cid = self.b.post(cmd, arg0, arg1)
+        self.step()
+        ack = self.b.ack(cid)
+        assert ack is not None
+        return ack
+
+    def settle(self):
+        self.step(int(self.b.L[C.L_SETTLE_N]) + 5)
+
+    def enabled(self):
+        self.settle()
+        assert self.command(C.CMD_ENABLE).ok and self.mode == MODE_ENABLED
+        self.step(5)
+        return self
+
+    def start(self, traj, lifted=False):
+        serial = self.b.stage_task(traj.ref_array())
+        return self.command(C.CMD_START, serial, float(lifted))
+
+    def ring_row(self, seq):
+        slot = seq % self.b.ring.shape[0]
+        assert self.b.ring_seq[slot] == seq
+        return self.b.ring[slot]
+
+    def fault(self):
+        D = self.D
+        return (int(D[C.D_FAULT]), int(D[C.D_FAULT_JOINT]), float(D[C.D_FAULT_VALUE]),
+                float(D[C.D_FAULT_LIMIT]))
+
+
+def run_until_fault(h, max_cycles, dq=(0.0, 0.0)):
+    """Step until the mode is FAULT; returns the seq of that cycle, asserting torque was on before."""
+    for _ in range(max_cycles):
+        seq = h.seq
+        h.step(dq=dq)
+        if h.mode == MODE_FAULT:
+            return seq
+        assert np.any(h.b.tau != 0.0), "torque should be on until the fault"
+    raise AssertionError(f"no fault within {max_cycles} cycles")
+
+
+def assert_tripped_with_zero_torque(h, seq, code, joint):
+    got = h.fault()
+    assert (got[0], got[1]) == (code, joint), FAULT_NAMES[got[0]]
+    assert np.all(h.b.tau == 0.0)  # the torque sent at the next exchange
+    row = h.ring_row(seq)
+    assert row[T_MODE] == MODE_FAULT and row[T_FAULT] == code
+    assert row[T_TAU1] == 0.0 and row[T_TAU1 + 1] == 0.0
+    assert int(h.D[C.D_FAULT_SEQ]) == seq
+
+
+# ------------------------------------------------------------------ start-up, estimator, enable
+
+
+def test_idle_is_torque_free_and_the_filter_starts_from_the_first_fresh_sample():
+    h = Harness()
+    h.fresh = False
+    h.b.sens[SENS_Q1:SENS_Q1 + 2] = math.nan
+    h.step(3)
+    assert h.D[C.D_EST_INIT] == 0.0 and np.all(h.b.tau == 0.0) and h.mode == MODE_IDLE
+    h.fresh = True
+    h.step()
+    assert h.D[C.D_EST_INIT] == 1.0
+    assert np.allclose(h.b.out[O_QHAT:O_QHAT + 2], HOME, atol=RPC.max())  # from the sample, not from 0
+    h.step(200)
+    assert np.all(h.b.tau == 0.0) and h.mode == MODE_IDLE
+
+
+def test_enable_is_refused_until_the_estimator_settled_then_holds_the_estimate():
+    h = Harness(controller=ControllerConfig(kind="fbc"))  # no d_hat: the static arm's "support" not cancelled
+    h.step(5)
+    ack = h.command(C.CMD_ENABLE)
+    assert (ack.code, ack.reason) == (C.ACK_REJECTED, C.R_NOT_SETTLED) and h.mode == MODE_IDLE
+    h.settle()
+    ack = h.command(C.CMD_ENABLE)
+    assert ack.ok and h.mode == MODE_ENABLED
+    assert np.all(h.b.tau == 0.0)  # the enabling cycle itself still ran with torque off
+    hold = h.D[C.D_HOLD:C.D_HOLD + 2].copy()
+    assert np.allclose(hold, HOME, atol=RPC.max())
+    h.step(50)
+    assert abs(h.b.tau[0]) > 0.5  # holding against gravity
+    assert h.command(C.CMD_ENABLE).code == C.ACK_INVALID_STATE  # enable twice
+
+
+def test_enable_while_moving_decelerates_smoothly_before_holding():
+    h = Harness(SafetyConfig(**LOOSE))
+    h.settle()
+    h.step(300, dq=(0.4, 0.0))
+    ack = h.command(C.CMD_ENABLE)
+    assert ack.ok and h.mode == MODE_STOPPING
+    h.track = True
+    refs = []
+    while h.mode == MODE_STOPPING:
+        h.step()
+        refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+    assert h.mode == MODE_ENABLED and abs(refs[-1][1]) < 1e-9
+    assert max(abs(r[2]) for r in refs) <= 5.0 * (1 + 1e-6)
+
+
+def test_enable_outside_the_soft_limits_is_refused():
+    h = Harness(q=(P.robot.q1_max + 0.1, 0.9))
+    h.settle()
+    ack = h.command(C.CMD_ENABLE)
+    assert (ack.code, ack.reason, ack.joint) == (C.ACK_REJECTED, C.R_OUT_OF_LIMITS, 1)
+
+
+# ------------------------------------------------------------------ every safety check
+
+
+def _ramp(joint, speed):
+    dq = [0.0, 0.0]
+    dq[joint] = speed
+    return tuple(dq)
+
+
+def test_joint_limit():
+    h = Harness(SafetyConfig(**{**LOOSE, "position_margin": 0.05}), q=(P.robot.q1_max - 0.02, 0.9)).enabled()
+    seq = run_until_fault(h, 2000, dq=_ramp(0, 0.3))
+    assert_tripped_with_zero_torque(h, seq, F_JOINT_LIMIT, 1)
+    _, _, value, limit = h.fault()
+    assert value > limit == pytest.approx(P.robot.q1_max + 0.05)
+
+
+def test_velocity_limit():
+    h = Harness(SafetyConfig(**{**LOOSE, "velocity_margin": 0.5})).enabled()
+    seq = run_until_fault(h, 2000, dq=_ramp(1, -4.0))
+    assert_tripped_with_zero_torque(h, seq, F_VELOCITY, 2)
+    _, _, value, limit = h.fault()
+    assert value < -limit and limit == pytest.approx(P.robot.dq2_max + 0.5)
+
+
+def test_following_error():
+    h = Harness(SafetyConfig(**{**LOOSE, "following_error": 0.05})).enabled()
+    seq = run_until_fault(h, 2000, dq=_ramp(1, 0.3))
+    assert_tripped_with_zero_torque(h, seq, F_FOLLOWING, 2)
+    msg = fault_message(*h.fault())
+    assert msg.startswith("FOLLOWING_ERROR: joint 2 error 0.05") and msg.endswith("exceeds 0.0500 rad")
+
+
+def test_sustained_torque_saturation():
+    h = Harness(SafetyConfig(**{**LOOSE, "saturation_cycles": 50}), ControllerConfig(kind="fbc")).enabled()
+    seq = run_until_fault(h, 2000, dq=(2.0, 0.0))  # dragged away: kp e + kd de ~ 100 rad/s^2 x M11 > 31 N m
+    assert_tripped_with_zero_torque(h, seq, F_SATURATION, 1)
+    assert h.fault()[2] == 50
+
+
+def test_non_finite_estimate():
+    h = Harness().enabled()
+    h.b.S[S_X + 1] = math.nan
+    seq = h.seq
+    h.step()
+    assert_tripped_with_zero_torque(h, seq, F_ESTIMATOR, 1)
+
+
+def test_innovation_beyond_its_bound_in_counts():
+    h = Harness(SafetyConfig(innovation_counts=25)).enabled()
+    h.q = h.q + np.array([0.0, 100 * RPC[1]])  # 100 lost hall counts at joint 2
+    seq = h.seq
+    h.step()
+    assert_tripped_with_zero_torque(h, seq, F_INNOVATION, 2)
+    assert "INNOVATION: joint 2 innovation +0.13" in fault_message(*h.fault())
+
+
+def test_plant_silence_trips_at_exactly_silence_cycles():
+    h = Harness(SafetyConfig(silence_cycles=20)).enabled()
+    h.fresh = False
+    h.step(19)
+    assert h.mode == MODE_ENABLED  # prediction only, still holding
+    seq = h.seq
+    h.step()
+    assert_tripped_with_zero_torque(h, seq, F_PLANT_SILENT, 0)
+    assert h.fault()[2] == 20
+
+
+@pytest.mark.parametrize("slot,value,joint", [(SENS_FAULT, 2.0, 0),
+                                              (SENS_STATUS1 + 1, float(STATUS_FAULT), 2)])
+def test_plant_fault(slot, value, joint):
+    h = Harness().enabled()
+    h.override = {slot: value}
+    seq = h.seq
+    h.step()
+    assert_tripped_with_zero_torque(h, seq, F_PLANT_FAULT, joint)
+
+
+def test_invalid_sensor_reading():
+    h = Harness().enabled()
+    h.override = {SENS_Q1: math.nan}
+    seq = h.seq
+    h.step()
+    assert_tripped_with_zero_torque(h, seq, F_SENSOR_INVALID, 1)
+    assert np.all(np.isfinite(h.b.S))  # the NaN never reached the filter
+
+
+def test_consecutive_missed_deadlines():
+    h = Harness(SafetyConfig(missed_deadlines=20)).enabled()
+    h.late_ns = 2_000_000
+    h.step(19)
+    h.late_ns = 0
+    h.step()  # one on-time cycle resets the run
+    h.late_ns = 2_000_000
+    h.step(19)
+    assert h.mode == MODE_ENABLED
+    seq = h.seq
+    h.step()
+    assert_tripped_with_zero_torque(h, seq, F_DEADLINE, 0)
+
+
+def test_heartbeat_deadman():
+    h = Harness(SafetyConfig(heartbeat_timeout=0.1)).enabled()
+    h.D[C.D_HB_DEADLINE] = h.t + 0.1
+    h.D[C.D_HB_ARMED] = 1.0
+    h.step(95)
+    assert h.mode == MODE_ENABLED
+    h.D[C.D_HB_DEADLINE] = h.t + 0.1  # refreshed in time
+    h.step(95)
+    assert h.mode == MODE_ENABLED
+    seq = run_until_fault(h, 20)
+    assert_tripped_with_zero_torque(h, seq, F_HEARTBEAT, 0)
+    assert h.D[C.D_HB_ARMED] == 0.0
+
+
+def test_torque_checks_do_not_run_while_torque_is_off():
+    h = Harness(SafetyConfig(following_error=0.01, missed_deadlines=5))
+    h.settle()
+    h.late_ns = 5_000_000
+    h.step(100, dq=(0.5, 0.0))  # falling and late, but drives are off
+    assert h.mode == MODE_IDLE and h.D[C.D_FAULT] == 0
+
+
+# ------------------------------------------------------------------ latching and reset
+
+
+def test_faults_latch_the_first_is_kept_later_ones_are_counted():
+    h = Harness(SafetyConfig(**{**LOOSE, "following_error": 0.05, "silence_cycles": 10})).enabled()
+    seq = run_until_fault(h, 2000, dq=_ramp(0, 0.5))
+    first = h.fault()
+    h.q = np.array(HOME)
+    h.step(500)  # the cause is gone: still latched, torque off
+    assert h.mode == MODE_FAULT and h.fault() == first and np.all(h.b.tau == 0.0)
+    h.fresh = False
+    h.step(20)  # a later fault: counted, the first kept
+    assert h.fault() == first and h.D[C.D_FAULT_SEQ] == seq
+    assert h.D[C.D_FAULT_LATER] == 1 and int(h.D[C.D_FAULT_SEEN]) & (1 << F_PLANT_SILENT)
+
+
+def test_reset_rules():
+    h = Harness(SafetyConfig(silence_cycles=10, alive_cycles=10)).enabled()
+    assert h.command(C.CMD_RESET).code == C.ACK_INVALID_STATE  # nothing to reset
+    h.fresh = False
+    h.step(15)
+    assert h.mode == MODE_FAULT
+    ack = h.command(C.CMD_RESET)
+    assert (ack.code, ack.reason, int(ack.value)) == (C.ACK_REJECTED, C.R_CAUSE_PERSISTS, F_PLANT_SILENT)
+    h.fresh = True
+    h.step(3)
+    ack = h.command(C.CMD_RESET)  # fresh again, but not for alive_cycles yet
+    assert (ack.code, ack.reason) == (C.ACK_REJECTED, C.R_PLANT_NOT_ALIVE)
+    h.step(10)
+    ack = h.command(C.CMD_RESET)
+    assert ack.ok and h.mode == MODE_IDLE and h.D[C.D_FAULT] == 0
+    h.step()
+    assert h.D[C.D_EST_N] == 1  # the filter restarted from a fresh sample
+    assert h.command(C.CMD_ENABLE).reason == C.R_NOT_SETTLED
+
+
+def test_reset_in_the_cycle_a_fault_latches_is_refused():
+    h = Harness(SafetyConfig(silence_cycles=5)).enabled()
+    h.step()
+    h.fresh = False
+    h.step(4)
+    h.D[C.D_MODE] = MODE_FAULT  # a reset already queued for an earlier fault ...
+    h.D[C.D_FAULT] = 0
+    ack = h.command(C.CMD_RESET)  # ... meets a new one latched in the same cycle
+    assert (ack.code, ack.reason) == (C.ACK_REJECTED, C.R_JUST_LATCHED) and h.D[C.D_FAULT] == F_PLANT_SILENT
+
+
+def test_a_fault_during_a_task_ends_it():
+    h = Harness(SafetyConfig(silence_cycles=5)).enabled()
+    h.track = True
+    assert h.start(min_jerk_joint(h.b.out[O_QHAT:O_QHAT + 2], (0.5, 1.2), 1.0, P)).ok
+    h.step(100)
+    h.fresh = False
+    h.step(5)
+    assert h.mode == MODE_FAULT and h.D[C.D_TASK] == 0 and np.all(h.b.tau == 0.0)
+
+
+# ------------------------------------------------------------------ tasks, smooth stop, e-stop
+
+
+def test_task_runs_and_ends_holding_its_last_point():
+    h = Harness().enabled()
+    h.track = True
+    q0 = h.b.out[O_QHAT:O_QHAT + 2].copy()
+    traj = min_jerk_joint(q0, (0.45, 1.1), 0.5, P, dwell=0.1)
+    assert h.start(traj).ok and h.mode == MODE_RUNNING
+    h.step(len(traj) - 1)
+    assert h.mode == MODE_RUNNING
+    h.step()
+    assert h.mode == MODE_ENABLED and np.allclose(h.D[C.D_HOLD:C.D_HOLD + 2], traj.q[-1], atol=0)
+    h.step(10)
+    assert np.allclose(h.D[[C.D_REF, C.D_REF + 3]], traj.q[-1])
+
+
+def test_start_checks_mode_and_that_the_robot_has_not_moved():
+    h = Harness()
+    h.settle()
+    traj = min_jerk_joint(HOME, (0.45, 1.1), 0.5, P)
+    assert h.start(traj).code == C.ACK_INVALID_STATE
+    h.command(C.CMD_ENABLE)
+    far = min_jerk_joint((0.35, 0.9), (0.45, 1.1), 0.5, P)
+    ack = h.start(far)
+    assert (ack.code, ack.reason, ack.joint) == (C.ACK_REJECTED, C.R_MOVED, 1) and h.mode == MODE_ENABLED
+
+
+def test_start_waits_for_its_own_table():
+    h = Harness().enabled()
+    traj = min_jerk_joint(h.b.out[O_QHAT:O_QHAT + 2], (0.45, 1.1), 0.5, P)
+    h.b.stage_task(traj.ref_array())
+    cid = h.b.post(C.CMD_START, h.b.staged[0] + 1.0)  # names a table the cycle has not been handed
+    h.step(3)
+    assert h.b.ack(cid) is None and h.mode == MODE_ENABLED
+    h.b.cancel()
+
+
+@pytest.mark.parametrize("fraction", [0.3, 0.5, 0.8])
+def test_smooth_stop_never_jumps(fraction):
+    h = Harness().enabled()
+    h.track = True
+    q0 = h.b.out[O_QHAT:O_QHAT + 2].copy()
+    traj = min_jerk_joint(q0, (q0[0] + 0.8, q0[1] - 0.6), 1.5, P)
+    assert h.start(traj).ok
+    refs = []
+    for _ in range(int(fraction * len(traj))):
+        h.step()
+        refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+    stop_at = len(refs)
+    assert h.command(C.CMD_STOP).ok and h.mode == MODE_STOPPING
+    refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+    assert h.command(C.CMD_STOP).ok and h.mode == MODE_STOPPING  # stop while stopping: a no-op
+    refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+    while h.mode == MODE_STOPPING:
+        h.step()
+        refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+    assert h.mode == MODE_ENABLED
+    h.step(5)
+    refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+    r = np.array(refs)
+    q, dq, ddq = r[:, [0, 3]], r[:, [1, 4]], r[:, [2, 5]]
+    a_max = max(5.0, np.abs(ddq[stop_at]).max())
+    # continuous position and velocity: one period's worth of change at most, never a jump
+    assert np.all(np.abs(np.diff(q, axis=0)) <= np.abs(dq[:-1]) * DT + a_max * DT**2 + 1e-12)
+    assert np.all(np.abs(np.diff(dq, axis=0)) <= a_max * DT * 1.001 + 1e-6)
+    assert np.abs(ddq[stop_at:]).max() <= a_max * (1 + 1e-6)  # within the deceleration limit
+    assert np.all(np.abs(dq[-1]) < 1e-9) and np.all(np.abs(dq[stop_at]) > 0.05)  # was moving, now rests
+
+
+def test_task_that_ends_moving_is_stopped_smoothly():
+    h = Harness().enabled()
+    h.track = True
+    q0 = h.b.out[O_QHAT:O_QHAT + 2].copy()
+    traj = min_jerk_joint(q0, (q0[0] + 0.5, q0[1]), 1.0, P).truncated(0.5)  # ends at full speed
+    assert h.start(traj, lifted=False).ok
+    h.step(len(traj))
+    assert h.mode == MODE_STOPPING
+    while h.mode == MODE_STOPPING:
+        h.step()
+    assert h.mode == MODE_ENABLED and h.D[C.D_HOLD] > traj.q[-1, 0]
+
+
+def _in_mode(mode):
+    h = Harness(SafetyConfig(silence_cycles=5))
+    if mode == MODE_IDLE:
+        h.settle()
+        return h
+    h.enabled()
+    if mode in (MODE_RUNNING, MODE_STOPPING):
+        h.track = True
+        q0 = h.b.out[O_QHAT:O_QHAT + 2].copy()
+        assert h.start(min_jerk_joint(q0, (q0[0] + 0.5, q0[1]), 1.0, P)).ok
+        h.step(300)
+        if mode == MODE_STOPPING:
+            assert h.command(C.CMD_STOP).ok
+    if mode == MODE_FAULT:
+        h.fresh = False
+        h.step(5)
+        h.fresh = True
+    assert h.mode == mode
+    return h
+
+
+@pytest.mark.parametrize("mode", [MODE_IDLE, MODE_ENABLED, MODE_RUNNING, MODE_STOPPING, MODE_FAULT])
+def test_estop_from_every_mode_zero_torque_in_the_same_cycle(mode):
+    h = _in_mode(mode)
+    fault_before = h.fault()
+    received = h.seq
+    h.D[C.D_ESTOP_REQ] = 1.0
+    h.step()
+    assert h.mode == MODE_ESTOP and h.D[C.D_ESTOP_SEQ] == received
+    assert np.all(h.b.tau == 0.0) and h.ring_row(received)[T_MODE] == MODE_ESTOP
+    assert h.ring_row(received)[T_TAU1] == 0.0 and h.fault() == fault_before  # a fault is kept
+    h.D[C.D_ESTOP_REQ] = 1.0  # again: a no-op
+    h.step(20)
+    assert h.mode == MODE_ESTOP and h.D[C.D_ESTOP_COUNT] == 2
+    assert h.command(C.CMD_ENABLE).code == C.ACK_INVALID_STATE
+    assert h.command(C.CMD_RESET).ok and h.mode == MODE_IDLE
+
+
+def test_estop_wins_over_a_command_in_the_same_cycle():
+    h = Harness()
+    h.settle()
+    h.D[C.D_ESTOP_REQ] = 1.0
+    assert h.command(C.CMD_ENABLE).ok  # taken, then overridden by the e-stop of the same cycle
+    assert h.mode == MODE_ESTOP and np.all(h.b.tau == 0.0)
+
+
+# ------------------------------------------------------------------ gains, allocation, configuration
+
+
+def test_gain_change_ramps_while_torque_is_on_and_is_immediate_when_off():
+    h = Harness().enabled()
+    h.b.stage_controller(ControllerConfig(kp=(200.0, 100.0)))
+    assert h.command(C.CMD_SET_GAINS).ok
+    n = int(h.b.L[C.L_RAMP_N])
+    seen = []
+    for _ in range(n + 5):
+        h.step()
+        seen.append(h.b.K[K_KP])
+    assert seen[0] == pytest.approx(100.0 + 100.0 / n) and seen[n // 2 - 1] == pytest.approx(150.0)
+    assert seen[-1] == 200.0 and np.all(np.diff(seen) >= 0)
+    assert h.command(C.CMD_DISABLE).ok and h.mode == MODE_IDLE
+    h.b.stage_controller(ControllerConfig(kp=(50.0, 50.0)))
+    assert h.command(C.CMD_SET_CONTROLLER).ok and h.b.K[K_KP] == 50.0
+
+
+def test_set_controller_is_refused_while_running():
+    h = _in_mode(MODE_RUNNING)
+    h.b.stage_controller(ControllerConfig(kind="fbc"))
+    assert h.command(C.CMD_SET_CONTROLLER).code == C.ACK_INVALID_STATE
+    assert h.command(C.CMD_SET_GAINS).ok
+
+
+def test_the_cycle_does_not_allocate():
+    """Numba boxes each NumPy argument once per call from Python (one MemInfo per array); anything
+    beyond exactly that would be an allocation inside the cycle."""
+    from numba.core.runtime import _nrt_python, rtsys
+
+    h = Harness().enabled()
+    h.track = True
+    q0 = h.b.out[O_QHAT:O_QHAT + 2].copy()
+    assert h.start(min_jerk_joint(q0, (q0[0] + 0.5, q0[1]), 1.0, P)).ok
+    h.step(10)
+    arrays = 15  # array arguments of rt_cycle
+    _nrt_python.memsys_enable_stats()
+    try:
+        before = rtsys.get_allocation_stats().alloc
+        h.step(300)
+        assert h.command(C.CMD_STOP).ok  # a command, a smooth-stop plan, the stop, the hold
+        h.step(300)
+        allocated = rtsys.get_allocation_stats().alloc - before
+    finally:
+        _nrt_python.memsys_disable_stats()
+    assert h.mode == MODE_ENABLED
+    assert allocated == 601 * arrays
+
+
+def test_estimate_velocity_comes_from_the_filter_not_the_true_state():
+    h = Harness(SafetyConfig(**LOOSE))
+    h.settle()
+    h.b.sens[14:18] = 123.0  # SENS_TRUE_*: must be ignored
+    h.step(200, dq=(0.5, -0.5))
+    assert h.b.out[O_DQHAT:O_DQHAT + 2] == pytest.approx([0.5, -0.5], abs=0.05)
+
+
+@pytest.mark.parametrize("kw,text", [
+    ({"following_error": -1.0}, "[safety] following_error = -1.0: must be in [0.001, 1] rad"),
+    ({"saturation_cycles": 2.5}, "must be a whole number"),
+    ({"silence_cycles": True}, "must be a number"),
+    ({"stop_deceleration": math.nan}, "stop_deceleration = nan"),
+])
+def test_safety_config_rejects_bad_values(kw, text):
+    with pytest.raises(SafetyConfigError, match=None) as info:
+        SafetyConfig(**kw)
+    assert text in str(info.value)
+
+
+def test_safety_config_unknown_key():
+    with pytest.raises(SafetyConfigError, match="unknown key \\[safety\\] folowing_error"):
+        SafetyConfig.from_mapping({"folowing_error": 0.1})
