@@ -169,3 +169,168 @@ def bench_startup(quick: bool) -> dict[str, Any]:
         with tempfile.TemporaryDirectory() as d:
             result["cold_s"] = time_to_status(d)
     return result
+
+
+def bench_loop(quick: bool, fifo_permitted: bool) -> dict[str, Any]:
+    """The daemon loop beside the naive loop (itbot.loop_benchmark), plain scheduling and, where
+    permitted, SCHED_FIFO priority 80 pinned to the last CPU."""
+    from itbot.loop_benchmark import run_loop_benchmark
+
+    duration = 10.0 if quick else 60.0
+    common = {"rtt_requests": 200 if quick else 1000, "estop_trials": 3 if quick else 10}
+    runs = {"sched_other": run_loop_benchmark(duration, **common)}
+    if fifo_permitted:
+        cpu = str((os.cpu_count() or 1) - 1)
+        fifo_args = ("--priority", "80", "--cpu", cpu)
+        runs["sched_fifo"] = run_loop_benchmark(duration, **common, daemon_args=fifo_args)
+    return runs
+
+
+def _exchange_times(plant: Any, cycles: int) -> np.ndarray:
+    """Wall time (ns) of each exchange, gravity torque held, GC frozen as in the daemon."""
+    from rt_core.model import gravity
+    from rt_core.pacer import freeze_gc, thaw_gc
+    from rt_core.plant import new_sensors
+
+    sensors = new_sensors()
+    tau = gravity(np.array([0.3, 0.5]), plant.params)
+    out = np.empty(cycles, dtype=np.int64)
+    freeze_gc()
+    try:
+        for k in range(cycles):
+            t0 = time.perf_counter_ns()
+            plant.exchange(tau, sensors)
+            out[k] = time.perf_counter_ns() - t0
+    finally:
+        thaw_gc()
+    return out
+
+
+def bench_can(quick: bool) -> dict[str, Any]:
+    """CAN exchange on python-can's virtual bus (simulated CiA 402 drives in lockstep) beside the
+    in-process `virtual` plant, and the computed worst-case bus load of the default drives."""
+    from drivers import open_plant
+    from drivers.can.config import default_can_config
+
+    cycles = 2_000 if quick else 20_000
+    with open_plant("can", virtual_drive=True, channel="itbot-bench", q0=(0.3, 0.5)) as plant:
+        can_ns = _exchange_times(plant, cycles)
+        timeouts = plant.stats()["timeouts"]
+    with open_plant("virtual", q0=(0.3, 0.5)) as plant:
+        plant.open()
+        virtual_ns = _exchange_times(plant, cycles)
+    budget = default_can_config().bus_budget()
+    c, v = percentiles_us(can_ns), percentiles_us(virtual_ns)
+    return {"can_exchange_us": c, "virtual_exchange_us": v, "ratio_p50": c["p50"] / v["p50"],
+            "timeouts": timeouts, "bits_per_cycle_worst": budget.cycle_bits[1],
+            "bus_load_worst_pct": 100 * budget.load[1]}
+
+
+def run_all(quick: bool, out_dir: Path | None, progress: Callable[[str], None]) -> dict[str, Any]:
+    """Every section in order; returns the report with the headline keys at top level."""
+    report: dict[str, Any] = {"machine": machine(), "quick": quick}
+    fifo = report["machine"]["sched_fifo"].startswith("permitted")
+    sections = (("step", "compiled FBC + DFK step vs NumPy", lambda: bench_step(quick)),
+                ("sim", "simulation speed (full and ideal fidelity)", lambda: bench_sim(quick)),
+                ("loop", "1 kHz daemon loop vs naive time.sleep loop, telemetry streaming",
+                 lambda: bench_loop(quick, fifo)),
+                ("can", "CAN exchange on the virtual bus vs the in-process plant", lambda: bench_can(quick)),
+                ("startup", "start-up to a daemon answering status", lambda: bench_startup(quick)))
+    for k, (key, title, fn) in enumerate(sections, 1):
+        progress(f"[{k}/{len(sections)}] {title} ...")
+        t0 = time.perf_counter()
+        report[key] = fn()
+        progress(f"      done in {time.perf_counter() - t0:.1f} s")
+    loop = report["loop"]["sched_fifo" if "sched_fifo" in report["loop"] else "sched_other"]
+    report.update({
+        "step_us": report["step"]["compiled_from_python_us"]["p50"],
+        "step_numpy_us": report["step"]["numpy_us"]["p50"],
+        "sim_rtf_full": report["sim"]["full"]["rtf_median"],
+        "sim_rtf_ideal": report["sim"]["ideal"]["rtf_median"],
+        "loop_p99_us": loop["daemon"]["lateness_p99_us"],
+        "naive_p99_us": loop["naive"]["lateness_p99_us"],
+        "loop_missed": loop["daemon"]["missed"],
+        "estop_cycles_max": max(loop["estop_cycles"]),
+        "zmq_rtt_p50_us": 1e3 * loop["rtt"]["status"]["p50_ms"],
+        "zmq_rtt_p99_us": 1e3 * loop["rtt"]["status"]["p99_ms"],
+        "telemetry_samples_per_s": loop["telemetry"]["received"] / loop["duration_s"],
+        "telemetry_drops": loop["telemetry"]["dropped_samples"] + loop["telemetry"]["missing"],
+        "can_cycle_p50_us": report["can"]["can_exchange_us"]["p50"],
+        "can_cycle_p99_us": report["can"]["can_exchange_us"]["p99"],
+        "startup_warm_s": report["startup"]["warm_s"],
+        "startup_cold_s": report["startup"]["cold_s"],
+    })
+    if out_dir is not None:
+        report["histogram_png"] = str(plot_lateness(out_dir / "lateness.png", report["loop"]))
+    return report
+
+
+def plot_lateness(path: Path, loop_runs: dict[str, Any]) -> Path:
+    """Lateness histograms, daemon vs naive loop, one panel per scheduling policy (log counts)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(loop_runs), figsize=(6 * len(loop_runs), 4), squeeze=False)
+    for ax, (policy, run) in zip(axes[0], loop_runs.items(), strict=True):
+        for name, color in (("daemon", "C0"), ("naive", "C3")):
+            h = np.asarray(run[name]["histogram_us"], dtype=float).reshape(-1, 2)
+            edges = np.logspace(0, 5, 60)
+            counts, _ = np.histogram(np.maximum(h[:, 0], 1.0), bins=edges, weights=h[:, 1])
+            ax.stairs(counts, edges, color=color, label=f"{name}: p99 {run[name]['lateness_p99_us']:.0f} us, "
+                      f"missed {run[name]['missed']}")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("wake-up lateness (us)")
+        ax.set_ylabel("cycles")
+        ax.set_title(f"1 kHz loop, {policy}, {run['duration_s']:g} s")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _row(label: str, p: dict[str, float], unit: str = "us", digits: int = 2) -> str:
+    """One table row: label, then p50 / p99 / max with units."""
+    return f"   {label:<44}" + "".join(f"{p[k]:10.{digits}f} {unit}" for k in ("p50", "p99", "max"))
+
+
+def format_report(r: dict[str, Any]) -> str:
+    """A readable report: machine, then one block per section with absolute figures and ratios."""
+    from itbot.loop_benchmark import format_report as loop_report
+
+    m, st, sim, can, up = r["machine"], r["step"], r["sim"], r["can"], r["startup"]
+    head = f"   {'':<44}{'p50':>13}{'p99':>13}{'max':>13}"
+    lines = [f"itbot bench{' --quick' if r['quick'] else ''}",
+             f"machine: {m['cpu']}, {m['cores']} cores, kernel {m['kernel']} ({m['preemption']}), "
+             f"SCHED_FIFO {m['sched_fifo']}",
+             f"         Python {m['python']}, Numba {m['numba']}, NumPy {m['numpy']}", "",
+             "1. RT step (FBC + DFK), per call from Python", head,
+             _row("compiled", st["compiled_from_python_us"]),
+             _row("NumPy reference (8x8)", st["numpy_us"]),
+             f"   ratio at p50: {st['ratio_p50']:.0f}x; inside a compiled loop "
+             f"{st['compiled_in_loop_us']:.2f} us", "",
+             "2. simulation speed (paper-s3), real-time factor: median (min - max)"]
+    for fid, label in (("full", "full fidelity (20 kHz FPGA substeps)"), ("ideal", "ideal fidelity")):
+        s = sim[fid]
+        lines.append(f"   {label:<44}{s['rtf_median']:8.0f}x ({s['rtf_min']:.0f} - {s['rtf_max']:.0f})")
+    lines += ["", "3./4. loop timing, e-stop, ZeroMQ (per scheduling policy)"]
+    for policy, run in r["loop"].items():
+        lines.append(f"   -- {policy} --")
+        lines += ["   " + line for line in loop_report(run).splitlines()]
+    cold = f"{up['cold_s']:.1f} s" if up["cold_s"] is not None else up.get("cold_note", "skipped")
+    lines += ["", "5. CAN exchange on the virtual bus (simulated CiA 402 drives)", head,
+              _row("can", can["can_exchange_us"], digits=1),
+              _row("virtual (in-process FPGA emulation)", can["virtual_exchange_us"], digits=1),
+              f"   ratio at p50 {can['ratio_p50']:.0f}x; timeouts {can['timeouts']}; default drives: "
+              f"{can['bits_per_cycle_worst']} bits/cycle worst case,",
+              f"   {can['bus_load_worst_pct']:.1f} % of 1 Mbit/s at 1 kHz", "",
+              "6. start-up to a daemon answering status",
+              f"   warm (kernels cached) {up['warm_s']:.2f} s; cold (empty cache) {cold}"]
+    if "histogram_png" in r:
+        lines.append(f"\nlateness histogram: {r['histogram_png']}")
+    return "\n".join(lines)

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 import zmq
 
 from rt_core.protocol import SeqTracker
@@ -59,7 +60,8 @@ def _percentiles(values: list[float]) -> dict[str, float]:
 
 
 class _Telemetry(threading.Thread):
-    """Counts every itbot/state sample (gaps via SeqTracker) and keeps (seq, mode, tau) rows."""
+    """Counts every itbot/state sample (gaps via SeqTracker), keeps (seq, mode, tau) rows and every
+    cycle's wake-up lateness (us), which gives the daemon loop's full lateness histogram."""
 
     def __init__(self, ctx: zmq.Context, endpoint: str) -> None:
         super().__init__(daemon=True)
@@ -70,6 +72,7 @@ class _Telemetry(threading.Thread):
         self.sock.connect(endpoint)
         self.tracker = SeqTracker()
         self.rows: list[tuple[int, int, float, float]] = []
+        self.late_us: list[float] = []
         self.stop = threading.Event()
 
     def run(self) -> None:
@@ -79,6 +82,7 @@ class _Telemetry(threading.Thread):
                 for s in msgpack.unpackb(payload, raw=False):
                     self.tracker.update(s["seq"])
                     self.rows.append((s["seq"], s["mode"], s["tau"][0], s["tau"][1]))
+                    self.late_us.append(s["late_us"])
         self.sock.close()
 
 
@@ -224,13 +228,16 @@ def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, es
                    "skipped": loop["skipped"], "faults_total": final["faults_total"],
                    "exit_code": daemon.returncode},
         "naive": {**{k: naive_stats[k] for k in keys}, "rate_hz": naive_stats["rate_hz"],
-                  "drift_us": naive_stats["drift_us"]},
+                  "drift_us": naive_stats["drift_us"], "histogram_us": naive_stats["histogram_us"]},
         "estop_cycles": _estop_latencies(telemetry.rows, received),
         "estop_cycles_reported": replied,
         "rtt": rtt,
         "telemetry": {"received": telemetry.tracker.received, "gaps": telemetry.tracker.gaps,
                       "missing": telemetry.tracker.missing, **final["telemetry"]},
     }
+    late = np.floor(np.asarray([v for v in telemetry.late_us if v == v]))  # 1 us bins, NaN dropped
+    edges, counts = np.unique(late, return_counts=True)
+    result["daemon"]["histogram_us"] = [[float(e), int(c)] for e, c in zip(edges, counts, strict=True)]
     result["p99_ratio"] = result["daemon"]["lateness_p99_us"] / result["naive"]["lateness_p99_us"]
     return result
 

@@ -141,7 +141,7 @@ class LoopStats:
     `record_phase` only write into these arrays."""
 
     def __init__(self, period_s: float, phases: Sequence[str] = (), bin_s: float = 1e-6,
-                 range_s: float = 5e-3) -> None:
+                 range_s: float = 0.1) -> None:
         if not (period_s > 0 and bin_s > 0 and range_s >= bin_s):
             raise ValueError("need period_s > 0, bin_s > 0 and range_s >= bin_s")
         self.period_ns = int(round(period_s * 1e9))
@@ -167,6 +167,10 @@ class LoopStats:
     def record_phase(self, k: int, dt_ns: int) -> None:
         """Duration (ns) of phase `k` (index into `phases`) in this cycle."""
         record_phase_k(self.phase_max, k, dt_ns)
+
+    def histogram_us(self) -> list[list[float]]:
+        """Non-empty bins as [lower edge (us), count]; the overflow bin's edge is the range end."""
+        return [[k * self.bin_ns / 1e3, int(c)] for k, c in enumerate(self.hist) if c]
 
     def percentile_ns(self, q: float) -> float:
         """Lateness below which a fraction q of the samples lie: the upper edge of the bin holding the
@@ -231,7 +235,7 @@ def run_paced_loop(period_s: float, n: int, spin_s: float = 150e-6) -> dict[str,
 def _loop_report(name: str, stats: LoopStats, t0: int, t_end: int, n: int) -> dict[str, Any]:
     elapsed = max(1, t_end - t0)
     return {"loop": name, **stats.snapshot(), "rate_hz": n / (elapsed * 1e-9),
-            "drift_us": (t_end - t0 - n * stats.period_ns) / 1e3}
+            "drift_us": (t_end - t0 - n * stats.period_ns) / 1e3, "histogram_us": stats.histogram_us()}
 
 
 # ------------------------------------------------------------------ real-time process setup
