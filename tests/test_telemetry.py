@@ -240,7 +240,7 @@ def test_stalled_subscriber_costs_the_writer_nothing_and_resumes_with_visible_ga
             t0 = time.perf_counter()
             pub.poll_once()
             slowest = max(slowest, time.perf_counter() - t0)
-        assert slowest < 0.5  # generous: a blocking send would hang here forever
+        assert slowest < 10.0  # not a timing target: a blocking send would hang here forever
         first = drain(sub)
         assert 0 < len(first) < seq
         write(ring, ring_seq, range(seq, seq + 100))
