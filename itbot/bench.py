@@ -121,7 +121,8 @@ def _free_port() -> int:
 
 
 def time_to_status(cache_dir: str | None, timeout_s: float = 300.0) -> float:
-    """Seconds from spawning `itbot rt --plant virtual` until it answers `status`."""
+    """Seconds from spawning `itbot rt --plant virtual` until its `status` says the RT loop runs
+    (the command server answers earlier, while the kernels still compile)."""
     import msgpack
     import zmq
 
@@ -144,9 +145,12 @@ def time_to_status(cache_dir: str | None, timeout_s: float = 300.0) -> float:
             sock.connect(cmd_ep)
             sock.send(msgpack.packb({"cmd": "status", "id": 1}))
             if sock.poll(200):
-                sock.recv()
+                reply = msgpack.unpackb(sock.recv(), raw=False)
                 sock.close()
-                return time.perf_counter() - t0
+                if reply.get("ok") and reply["result"].get("running"):
+                    return time.perf_counter() - t0
+                time.sleep(0.05)
+                continue
             sock.close()
         raise RuntimeError(f"daemon did not answer within {timeout_s} s")
     finally:

@@ -235,9 +235,14 @@ def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, es
         "telemetry": {"received": telemetry.tracker.received, "gaps": telemetry.tracker.gaps,
                       "missing": telemetry.tracker.missing, **final["telemetry"]},
     }
-    late = np.floor(np.asarray([v for v in telemetry.late_us if v == v]))  # 1 us bins, NaN dropped
-    edges, counts = np.unique(late, return_counts=True)
-    result["daemon"]["histogram_us"] = [[float(e), int(c)] for e, c in zip(edges, counts, strict=True)]
+    # Every cycle's lateness arrived in telemetry (gap-free): exact percentiles and histogram, where the
+    # daemon's own live histogram stops at 5 ms and can only give the maximum beyond it.
+    late = np.asarray([v for v in telemetry.late_us if v == v])
+    if late.size:
+        for key, q in (("lateness_p50_us", 50), ("lateness_p99_us", 99), ("lateness_p999_us", 99.9)):
+            result["daemon"][key] = float(np.percentile(late, q))
+        edges, counts = np.unique(np.floor(late), return_counts=True)
+        result["daemon"]["histogram_us"] = [[float(e), int(c)] for e, c in zip(edges, counts, strict=True)]
     result["p99_ratio"] = result["daemon"]["lateness_p99_us"] / result["naive"]["lateness_p99_us"]
     return result
 

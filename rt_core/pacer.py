@@ -141,7 +141,7 @@ class LoopStats:
     `record_phase` only write into these arrays."""
 
     def __init__(self, period_s: float, phases: Sequence[str] = (), bin_s: float = 1e-6,
-                 range_s: float = 0.1) -> None:
+                 range_s: float = 5e-3) -> None:
         if not (period_s > 0 and bin_s > 0 and range_s >= bin_s):
             raise ValueError("need period_s > 0, bin_s > 0 and range_s >= bin_s")
         self.period_ns = int(round(period_s * 1e9))
@@ -211,7 +211,7 @@ class LoopStats:
 def run_naive_loop(period_s: float, n: int) -> dict[str, float]:
     """`time.sleep(period)` n times: lateness of each wake-up against the one it aimed at (previous
     wake-up + period), plus the accumulated drift against the ideal grid and the achieved rate."""
-    stats = LoopStats(period_s)
+    stats = LoopStats(period_s, range_s=0.2)  # a one-off report: afford exact tails up to 200 ms
     period_ns = stats.period_ns
     t0 = prev = time.perf_counter_ns()
     for _ in range(n):
