@@ -41,7 +41,7 @@ from rt_core.plant import (
     PlantError,
 )
 
-SENSOR_FAULTS = ("none", "freeze", "nan", "jump", "stale", "drive_fault")
+SENSOR_FAULTS = ("none", "freeze", "nan", "inf", "jump", "stale", "drive_fault")
 
 
 def _check_seed(value: Any) -> int:
@@ -73,7 +73,7 @@ class VirtualPlant(Plant):
         # Injected faults (inject_sensor_fault): per joint, then plant-wide.
         self._freeze = [False, False]
         self._frozen = [0.0, 0.0]
-        self._nan = [False, False]
+        self._bad = [0.0, 0.0]  # 0 = sane, else the non-finite value reported (NaN or inf)
         self._offset = [0.0, 0.0]
         self._stale = False
         self._drive_fault = False
@@ -116,7 +116,8 @@ class VirtualPlant(Plant):
         """Break the sensors from the next exchange on (joint None = both joints):
         "freeze" holds the counts at their last value, "nan" reports NaN angles and counts, "jump"
         offsets the counts by `counts` (persistent, like a missed hall edge), "stale" delivers no
-        fresh sample (fresh = 0) while the plant keeps moving, "drive_fault" disables the torque and
+        fresh sample (fresh = 0) while the plant keeps moving, "inf" reports +inf angles and counts
+        (a broken conversion), "drive_fault" disables the torque and
         reports the CiA 402 fault bit with FAULT_DRIVE, "none" clears every injected fault."""
         self._require_open()
         if mode not in SENSOR_FAULTS:
@@ -125,7 +126,7 @@ class VirtualPlant(Plant):
             raise PlantError(f"joint must be 0, 1 or None (both), got {joint!r}")
         joints = (0, 1) if joint is None else (joint,)
         if mode == "none":
-            self._freeze, self._nan, self._offset = [False, False], [False, False], [0.0, 0.0]
+            self._freeze, self._bad, self._offset = [False, False], [0.0, 0.0], [0.0, 0.0]
             self._stale = self._drive_fault = False
         elif mode == "stale":
             self._stale = True
@@ -135,10 +136,17 @@ class VirtualPlant(Plant):
             if mode == "freeze":
                 self._freeze[k] = True
                 self._frozen[k] = self.emulation.meas[M_COUNT1 + k] + self._offset[k]
-            elif mode == "nan":
-                self._nan[k] = True
+            elif mode in ("nan", "inf"):
+                self._bad[k] = np.nan if mode == "nan" else np.inf
             elif mode == "jump":
                 self._offset[k] += float(counts)
+
+    FAULTS = SENSOR_FAULTS
+
+    def inject_fault(self, fault: str, joint: int | None = None, counts: int = 0,
+                     cycles: int | None = None) -> None:
+        """Plant interface to `inject_sensor_fault` (`cycles` does not apply: faults last until "none")."""
+        self.inject_sensor_fault(fault, joint, counts)
 
     def exchange(self, tau: np.ndarray, sensors: np.ndarray) -> None:
         if self._state != "open":
@@ -161,8 +169,8 @@ class VirtualPlant(Plant):
         rpc = em.rad_per_count
         status = float(STATUS_FAULT) if self._drive_fault else self._status
         for k in (0, 1):
-            if self._nan[k]:
-                count = q = np.nan
+            if self._bad[k]:
+                count = q = self._bad[k]
             else:
                 count = self._frozen[k] if self._freeze[k] else m[M_COUNT1 + k] + self._offset[k]
                 q = (count + 0.5) * rpc[k]

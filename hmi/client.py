@@ -5,6 +5,12 @@ message, and a daemon that does not answer within the timeout becomes `NoDaemonE
 NO_REPLY) instead of a hang. A REQ socket that timed out is stuck in its send/receive lock-step, so
 the client closes it and opens a fresh one before the next request: it never wedges.
 
+Control lease (docs/PROTOCOL.md section 8): `acquire_lease()` stores the token, every later request
+carries it, `heartbeat_thread()` renews it, `release_lease()` (and `close()`) gives it back. While
+another client holds the lease, commands that move or configure the robot raise DaemonError with
+code NOT_CONTROLLER; `estop()` always works. CURVE: pass `server_key` (the daemon's public key file)
+and `client_key` (this client's secret key file, in the daemon's allow-list).
+
 Sockets are not thread-safe: use one `Client` per thread (`Heartbeat` opens its own). Imports only
 pyzmq and `rt_core.protocol`, never numba.
 
@@ -27,12 +33,14 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import zmq
+import zmq.auth
 
 from hmi.telemetry import TelemetrySubscriber
 from rt_core.protocol import (
     BAD_MESSAGE,
     DEFAULT_COMMAND_ENDPOINT,
     DEFAULT_TELEMETRY_ENDPOINT,
+    NOT_CONTROLLER,
     PROTOCOL_VERSION,
     TOPIC_STATE,
     TOPIC_STATUS,
@@ -43,6 +51,19 @@ from rt_core.protocol import (
 
 NO_REPLY = "NO_REPLY"  # client side: no reply within the timeout (no daemon, or it is stuck)
 DEFAULT_TIMEOUT = 2.0  # s; a loopback round trip takes about 0.1 ms, the daemon bounds its own waits
+
+
+def curve_options(server_key: str | os.PathLike, client_key: str | os.PathLike) -> dict[int, bytes]:
+    """Socket options for a CURVE client: the daemon's public key file and our secret key file
+    (both zmq.auth certificates, as written by `itbot keys generate`); ValueError if unusable."""
+    try:
+        server_public, _ = zmq.auth.load_certificate(server_key)
+        public, secret = zmq.auth.load_certificate(client_key)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"cannot read a CURVE key file: {exc}") from None
+    if not secret:
+        raise ValueError(f"{client_key}: holds no secret key; pass the client's .key_secret file")
+    return {zmq.CURVE_SERVERKEY: server_public, zmq.CURVE_PUBLICKEY: public, zmq.CURVE_SECRETKEY: secret}
 
 
 def is_ready(status: dict[str, Any]) -> bool:
@@ -62,22 +83,32 @@ class DaemonError(Exception):
 
 
 class NoDaemonError(DaemonError):
-    """No reply within the timeout: the daemon is not running, listens elsewhere, or is stuck."""
+    """No reply within the timeout: the daemon is not running, listens elsewhere, is stuck, or (CURVE)
+    does not admit this client's key; CURVE refusals are silent by design."""
 
     def __init__(self, endpoint: str, timeout: float, cmd: str) -> None:
         super().__init__(NO_REPLY, f"no reply to '{cmd}' from {endpoint} within {timeout:g} s; is the RT "
-                                   "daemon running there? (start it with: itbot rt --plant virtual)")
+                                   "daemon running there? (start it with: itbot rt --plant virtual; a daemon "
+                                   "with CURVE answers only allowed keys: --server-key, --client-key)")
         self.endpoint = endpoint
 
 
 class Client:
-    """Request/reply client; `timeout` (s) bounds every request."""
+    """Request/reply client; `timeout` (s) bounds every request. `sockopts` (e.g. `curve_options`)
+    go on every socket it opens, telemetry included; `server_key` + `client_key` build them."""
 
     def __init__(self, endpoint: str = DEFAULT_COMMAND_ENDPOINT, timeout: float = DEFAULT_TIMEOUT, *,
                  telemetry_endpoint: str = DEFAULT_TELEMETRY_ENDPOINT, name: str | None = None,
-                 context: zmq.Context | None = None) -> None:
+                 context: zmq.Context | None = None, server_key: str | os.PathLike | None = None,
+                 client_key: str | os.PathLike | None = None, sockopts: dict[int, Any] | None = None) -> None:
         if not timeout > 0:
             raise ValueError(f"timeout must be > 0 s, got {timeout!r}")
+        if (server_key is None) != (client_key is None):
+            raise ValueError("CURVE needs both server_key and client_key")
+        self.sockopts = dict(sockopts or {})
+        if server_key is not None:
+            self.sockopts.update(curve_options(server_key, client_key))
+        self.lease: str | None = None  # the control lease token, sent with every request while held
         self.endpoint = endpoint
         self.telemetry_endpoint = telemetry_endpoint
         self.timeout = timeout
@@ -107,6 +138,8 @@ class Client:
     def _open(self) -> zmq.Socket:
         if self._socket is None:
             sock = self._context.socket(zmq.REQ)
+            for opt, value in self.sockopts.items():
+                sock.setsockopt(opt, value)
             sock.setsockopt(zmq.LINGER, 0)
             sock.setsockopt(zmq.SNDTIMEO, int(self.timeout * 1000))
             try:
@@ -127,7 +160,7 @@ class Client:
         timeout = self.timeout if timeout is None else timeout
         with self._lock:
             req_id = next(self._ids)
-            frame = encode_request(cmd, args, id=req_id, client=self.name)
+            frame = encode_request(cmd, args, id=req_id, client=self.name, lease=self.lease)
             sock = self._open()
             try:
                 sock.send(frame)
@@ -153,6 +186,12 @@ class Client:
         return reply.result
 
     def close(self) -> None:
+        """Release a held lease (best effort, briefly), then close the socket."""
+        if self.lease is not None:
+            try:
+                self.release_lease(timeout=min(self.timeout, 0.5))
+            except DaemonError:
+                self.lease = None  # the daemon is gone: its lease times out on its own
         with self._lock:
             self._discard_socket()
 
@@ -176,6 +215,23 @@ class Client:
         from then on every heartbeat must come within its timeout or the daemon faults
         (HEARTBEAT_LOST); "disarm" disarms it."""
         return self.call("heartbeat", None if deadman is None else {"deadman": deadman})
+
+    def acquire_lease(self) -> dict[str, Any]:
+        """Become the controlling client (or renew): DaemonError NOT_CONTROLLER while another
+        holds the lease. Keep it alive with `heartbeat_thread()` (or any request within
+        `timeout_s`)."""
+        result = self.call("lease", {"action": "acquire"})
+        self.lease = result["token"]
+        return result
+
+    def release_lease(self, timeout: float | None = None) -> dict[str, Any]:
+        """Give the lease back (no-op result when none is held)."""
+        if self.lease is None:
+            return {"released": False}
+        try:
+            return self.call("lease", {"action": "release"}, timeout=timeout)
+        finally:
+            self.lease = None
 
     def enable(self) -> dict[str, Any]:
         return self.call("enable")
@@ -234,11 +290,14 @@ class Client:
     def subscribe(self, topics: tuple[bytes, ...] = (TOPIC_STATE, TOPIC_STATUS),
                   **kwargs: Any) -> TelemetrySubscriber:
         """A telemetry subscriber on this daemon's telemetry endpoint."""
+        kwargs.setdefault("sockopts", self.sockopts)
         return TelemetrySubscriber(self.telemetry_endpoint, topics, context=self._context, **kwargs)
 
     def heartbeat_thread(self, period: float = 0.5, **kwargs: Any) -> Heartbeat:
-        """A started `Heartbeat` towards this daemon (stop it, or use it as a context manager)."""
-        beat = Heartbeat(self.endpoint, period, timeout=self.timeout, context=self._context, **kwargs)
+        """A started `Heartbeat` towards this daemon (stop it, or use it as a context manager); it
+        renews this client's lease, whenever one is held."""
+        beat = Heartbeat(self.endpoint, period, timeout=self.timeout, context=self._context,
+                         lease=lambda: self.lease, sockopts=self.sockopts, **kwargs)
         beat.start()
         return beat
 
@@ -248,12 +307,16 @@ class Heartbeat:
 
     With `deadman` it arms the daemon's deadman on every beat and disarms it on a clean `stop()`:
     if this process dies or hangs, the daemon faults (HEARTBEAT_LOST, torque off) once no beat came
-    within its `heartbeat_timeout`; keep `period` well below that (a third). Failures are counted,
-    never raised; `on_error` (if given) is called with each DaemonError from the heartbeat thread."""
+    within its `heartbeat_timeout`; keep `period` well below that (a third). `lease` returns the
+    token to renew (None: no lease); a beat that finds the lease gone counts as a failure with code
+    NOT_CONTROLLER. Failures are counted, never raised; `on_error` (if given) is called with each
+    DaemonError from the heartbeat thread."""
 
     def __init__(self, endpoint: str = DEFAULT_COMMAND_ENDPOINT, period: float = 0.5, *,
                  deadman: bool = False, timeout: float = DEFAULT_TIMEOUT, context: zmq.Context | None = None,
-                 on_error: Callable[[DaemonError], None] | None = None) -> None:
+                 on_error: Callable[[DaemonError], None] | None = None,
+                 lease: Callable[[], str | None] | None = None,
+                 sockopts: dict[int, Any] | None = None) -> None:
         if not period > 0:
             raise ValueError(f"period must be > 0 s, got {period!r}")
         self.endpoint = endpoint
@@ -262,6 +325,8 @@ class Heartbeat:
         self.timeout = min(timeout, max(period, 0.05))  # a late beat is worth less than the next one
         self._context = context
         self.on_error = on_error
+        self._lease = lease or (lambda: None)
+        self._sockopts = sockopts
         self.beats = 0
         self.failures = 0
         self.last_error: DaemonError | None = None
@@ -290,17 +355,23 @@ class Heartbeat:
 
     def _run(self) -> None:
         with Client(self.endpoint, self.timeout, name=f"hmi-heartbeat-{os.getpid()}",
-                    context=self._context) as client:
-            while not self._stop.is_set():
-                self._beat(client, "arm" if self.deadman else None)
-                self._stop.wait(self.period)
-            if self.deadman and self.beats:
-                self._beat(client, "disarm")
+                    context=self._context, sockopts=self._sockopts) as client:
+            try:
+                while not self._stop.is_set():
+                    self._beat(client, "arm" if self.deadman else None)
+                    self._stop.wait(self.period)
+                if self.deadman and self.beats:
+                    self._beat(client, "disarm")
+            finally:
+                client.lease = None  # the lease is its owner's: closing this socket must not release it
 
     def _beat(self, client: Client, deadman: str | None) -> None:
+        token = client.lease = self._lease()
         try:
-            client.heartbeat(deadman)
+            beat = client.heartbeat(deadman)
             self.beats += 1
+            if token is not None and not beat.get("lease", {}).get("yours", True):
+                raise DaemonError(NOT_CONTROLLER, "the control lease was lost (timed out or taken over)")
         except DaemonError as exc:
             self.failures += 1
             self.last_error = exc

@@ -3,6 +3,8 @@
 Used by `itbot demo` and the end-to-end tests, so both exercise the daemon exactly as a user starts
 it. The child gets its own session: a Ctrl-C in the terminal reaches only the caller, which then
 shuts down in order (stop the task, disable, SIGTERM, wait) instead of the daemon dying mid-task.
+It also gets `--parent-pid` of the caller: if the caller is killed outright (SIGKILL, no cleanup),
+the daemon notices within 0.1 s and stops itself, torque off, instead of running on orphaned.
 Its output goes to a log file, never to a pipe that could fill up and block it.
 """
 
@@ -37,7 +39,8 @@ class DaemonProcess:
         self.telemetry_endpoint = telemetry_endpoint or free_tcp_endpoint()
         self.argv = [python, "-m", "itbot", "rt", "--plant", plant,
                      "--command-endpoint", self.command_endpoint,
-                     "--telemetry-endpoint", self.telemetry_endpoint, *extra_args]
+                     "--telemetry-endpoint", self.telemetry_endpoint, "--parent-pid", str(os.getpid()),
+                     *extra_args]
         self.log_path = Path(log_path) if log_path else None
         self.proc: subprocess.Popen | None = None
         self._log = None

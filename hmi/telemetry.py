@@ -77,10 +77,13 @@ class TelemetrySubscriber:
 
     def __init__(self, endpoint: str = DEFAULT_TELEMETRY_ENDPOINT,
                  topics: tuple[bytes, ...] = (TOPIC_STATE, TOPIC_STATUS), *,
-                 context: zmq.Context | None = None, rcvhwm: int = 1000, rcvbuf: int | None = None) -> None:
+                 context: zmq.Context | None = None, rcvhwm: int = 1000, rcvbuf: int | None = None,
+                 sockopts: dict[int, Any] | None = None) -> None:
         self.endpoint = endpoint
         self._context = context or zmq.Context.instance()
         self.socket = self._context.socket(zmq.SUB)
+        for opt, value in (sockopts or {}).items():  # CURVE keys (hmi.client.curve_options)
+            self.socket.setsockopt(opt, value)
         self.socket.setsockopt(zmq.LINGER, 0)
         self.socket.setsockopt(zmq.RCVHWM, rcvhwm)
         if rcvbuf is not None:

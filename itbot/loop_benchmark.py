@@ -37,7 +37,8 @@ from rt_core.protocol import SeqTracker
 PERIOD_S = 1e-3
 Q0 = (0.3324, 1.1040)  # rad: the default reach's start point (IK of (0.15, 0.25) m), so the task starts there
 BENCH_CONFIG = ('[robot]\nmounting = "horizontal"\n'  # e-stopped (torque-free): must not fall out of range
-                "[safety]\nmissed_deadlines = 100000\nsilence_cycles = 1000\n")
+                "[safety]\nmissed_deadlines = 100000\nsilence_cycles = 1000\n"
+                "[security]\nrate_limit = 1e6\nrate_burst = 1000000\n")  # round trips are timed back to back
 ESTOP_MODE = 5
 
 

@@ -9,6 +9,13 @@ Threads:
   mailbox and the thread waits, bounded by `ack_timeout_s`, for the cycle's acknowledgement, so the
   reply says what really happened. Mode checks are made by the cycle, atomically at its boundary.
 - `TelemetryPublisher` (XPUB) ships the ring the cycle writes and `status_snapshot` every 100 ms.
+- with `parent_pid`, a watcher thread sends the process SIGTERM once that parent is gone, so a killed
+  launcher cannot leave the daemon running (the usual orderly shutdown follows: torque off).
+
+Access (`rt_core.security`): the server applies the per-client rate limit and the control lease
+before `handle`; with CURVE keys a ZAP authenticator admits only allow-listed client keys.
+`inject_fault` (a test facility, refused unless `[daemon] allow_fault_injection`) is applied by the
+RT thread between two cycles, so the cycle it takes effect in is exact.
 
 The plant is handed in (dependency inversion): the daemon never chooses a backend. docs/DAEMON.md
 describes running it; docs/STATE_MACHINE.md the states, faults and reset rules.
@@ -16,6 +23,7 @@ describes running it; docs/STATE_MACHINE.md the states, faults and reset rules.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -81,11 +89,11 @@ from rt_core.cycle import (
     RtBuffers,
     warm_up,
 )
-from rt_core.daemon_config import DaemonConfig
+from rt_core.daemon_config import DaemonConfig, SecurityConfig
 from rt_core.jit import compile_notice
 from rt_core.pacer import LoopStats, Pacer, configure_realtime, freeze_gc, thaw_gc
 from rt_core.params import ItbotParams
-from rt_core.plant import Plant
+from rt_core.plant import Plant, PlantError
 from rt_core.protocol import (
     BAD_ARGS,
     BUSY,
@@ -107,6 +115,7 @@ from rt_core.safety import (
     SafetyConfig,
     fault_message,
 )
+from rt_core.security import CurveKeys, LeaseManager, RateLimiter, start_authenticator
 from rt_core.server import CommandRejected, CommandServer
 from rt_core.tasks import TaskError, build_task, task_catalog
 from rt_core.telemetry import TelemetryPublisher
@@ -114,10 +123,21 @@ from rt_core.trajectory import TrajectoryError
 
 PHASES = ("exchange", "cycle", "housekeeping")
 WARMUP_EXCHANGES = 5
+PARENT_POLL_S = 0.1
 
 
 class _Shutdown(Exception):
     """Raised by the signal handler while the daemon is still starting (plant open, compile)."""
+
+
+class _Injection:
+    """A fault to apply in the RT thread between two cycles; `seq` is the first cycle it affects."""
+
+    def __init__(self, apply: Callable[[], None]) -> None:
+        self.apply = apply
+        self.done = threading.Event()
+        self.seq = -1
+        self.error: str | None = None
 
 
 def _plain_options(options: dict[str, Any]) -> dict[str, Any]:
@@ -137,7 +157,8 @@ class RtDaemon:
     def __init__(self, plant: Plant, params: ItbotParams, controller: ControllerConfig,
                  safety: SafetyConfig | None = None, config: DaemonConfig | None = None, *,
                  controller_label: str = "tuned", plant_options: dict[str, Any] | None = None,
-                 quiet: bool = False) -> None:
+                 quiet: bool = False, security: SecurityConfig | None = None, curve: CurveKeys | None = None,
+                 parent_pid: int | None = None) -> None:
         self.plant = plant
         self.params = params
         self.controller = controller
@@ -146,6 +167,14 @@ class RtDaemon:
         self.config = config or DaemonConfig()
         self.plant_options = dict(plant_options or {})
         self.quiet = quiet
+        self.security = security or SecurityConfig()
+        self.curve = curve
+        self.parent_pid = parent_pid
+        self.lease = LeaseManager(self.security.lease_timeout)
+        self._authenticator: Any = None
+        self._injection: _Injection | None = None  # taken by the RT thread between two cycles
+        self._stall_ns = 0
+        self._stall_left = 0
         dt = params.timing.rt_dt
         self.buffers = RtBuffers(params, controller, self.safety)
         self.stats = LoopStats(dt, PHASES)
@@ -163,10 +192,11 @@ class RtDaemon:
         self._cancelled_at: int | None = None  # cycle seq of the last withdrawn command
         self._task_name: str | None = None
         self._estop_reason: str | None = None
-        self._handlers: dict[str, Callable[[dict[str, Any]], Any]] = {
-            "status": lambda a: self.status_snapshot(),
-            "get_config": lambda a: self.config_snapshot(),
+        self._handlers: dict[str, Callable[[Request], Any]] = {
+            "status": lambda r: self.status_snapshot(),
+            "get_config": lambda r: self.config_snapshot(),
             "heartbeat": self._heartbeat,
+            "lease": self._lease,
             "enable": self._simple(CMD_ENABLE, "enable"),
             "disable": self._simple(CMD_DISABLE, "disable"),
             "start": self._start,
@@ -175,6 +205,7 @@ class RtDaemon:
             "reset": self._reset,
             "set_gains": self._set_gains,
             "set_controller": self._set_controller,
+            "inject_fault": self._inject_fault,
         }
 
     # ---------------------------------------------------------------- lifecycle
@@ -197,11 +228,17 @@ class RtDaemon:
         if self._context is not None:
             return
         self._context = zmq.Context()
-        self.server = CommandServer(self, self.config.command_endpoint, context=self._context)
+        sec = self.security
+        self.server = CommandServer(self, self.config.command_endpoint, context=self._context,
+                                    curve=self.curve, lease=self.lease,
+                                    limiter=RateLimiter(sec.rate_limit, sec.rate_burst))
         self.publisher = TelemetryPublisher(self.buffers.ring, self.buffers.ring_seq, self.status_snapshot,
                                             self.config.telemetry_endpoint, context=self._context,
-                                            status_interval=self.config.status_interval_s, clock=self.now)
+                                            status_interval=self.config.status_interval_s, clock=self.now,
+                                            count_drops=self.config.telemetry_nodrop, curve=self.curve)
         try:
+            if self.curve is not None:  # before any bind: a CURVE socket without ZAP admits anyone
+                self._authenticator = start_authenticator(self._context, self.curve)
             self.server.start()
             self.publisher.start()
         except BaseException:
@@ -213,6 +250,8 @@ class RtDaemon:
         main = threading.current_thread() is threading.main_thread()
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
         try:
+            if self.parent_pid is not None:
+                threading.Thread(target=self._watch_parent, name="itbot-parent-watch", daemon=True).start()
             self.bind()
             self._start_plant()
             c = self.config
@@ -240,6 +279,18 @@ class RtDaemon:
                   f"max {summary['lateness_max_us']:.0f} us; torque off", file=sys.stderr, flush=True)
         return summary
 
+    def _watch_parent(self) -> None:
+        """SIGTERM to ourselves once `parent_pid` is no longer our parent (it died: we were
+        re-parented); the signal handler then stops the loop or aborts the start-up."""
+        while not self._closing:
+            if os.getppid() != self.parent_pid:
+                if not self.quiet:
+                    print(f"[itbot rt] parent process {self.parent_pid} is gone; stopping (torque off)",
+                          file=sys.stderr, flush=True)
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            time.sleep(PARENT_POLL_S)
+
     def _on_signal(self, signum: int, frame: object) -> None:
         self._stop_requested = True
         if not (self._running or self._closing):
@@ -261,6 +312,9 @@ class RtDaemon:
                     part.stop()
                 except RuntimeError as exc:
                     print(f"[itbot rt] warning: {exc}", file=sys.stderr)
+        if self._authenticator is not None:
+            self._authenticator.stop()
+            self._authenticator = None
         if self._context is not None:
             self._context.term()
             self._context = None
@@ -270,11 +324,14 @@ class RtDaemon:
             return
         opts = ", ".join(f"{k}={v}" for k, v in _plain_options(self.plant_options).items()) or "defaults"
         lines = [f"plant {self.plant.kind} ({opts})",
-                 f"commands {self.server.endpoint}   telemetry {self.publisher.endpoint}",
+                 f"commands {self.server.endpoint}   telemetry {self.publisher.endpoint}   "
+                 + ("CURVE, allowed clients in " + self.curve.allowed_clients if self.curve else "no CURVE"),
                  f"controller {self.controller.kind} ({self.controller_label}), period "
                  f"{self.params.timing.rt_dt * 1e3:g} ms"]
         for step, r in self.rt_report.items():
             lines.append(f"  {step:<16} {'applied' if r['applied'] else 'not applied':<12} {r['detail']}")
+        if self.config.allow_fault_injection:
+            lines.append("WARNING: fault injection enabled ([daemon] allow_fault_injection): a test facility")
         lines.append("running; SIGINT/SIGTERM stops (torque off)")
         print("\n".join(f"[itbot rt] {line}" for line in lines), file=sys.stderr, flush=True)
 
@@ -308,12 +365,28 @@ class RtDaemon:
             if promoted or now_seen != seen:
                 seen = now_seen
                 event.set()
+            if self._injection is not None or self._stall_left:
+                self._injected(int(D[D_SEQ]))
             if end_ns is not None and t0 >= end_ns:
                 break
             t3 = clock()
             stats.record_phase(2, t3 - t2)
             exec_ns = t3 - t0
             prev = t0
+
+    def _injected(self, seq: int) -> None:
+        """Housekeeping of the test facility (only reached once a fault was injected)."""
+        inj, self._injection = self._injection, None
+        if inj is not None:
+            try:
+                inj.apply()
+            except (PlantError, ValueError, IndexError) as exc:
+                inj.error = str(exc)
+            inj.seq = seq
+            inj.done.set()
+        if self._stall_left:
+            self._stall_left -= 1
+            time.sleep(self._stall_ns * 1e-9)
 
     # ---------------------------------------------------------------- status and configuration
 
@@ -351,6 +424,7 @@ class RtDaemon:
             "heartbeat": {"armed": bool(d[D_HB_ARMED]), "timeout_s": float(L[L_HB_TIMEOUT]),
                           "remaining_s": float(d[D_HB_DEADLINE] - d[D_T]) if d[D_HB_ARMED] else None},
             "loop": loop, "running": self._running,
+            "lease": self.lease.snapshot(), "curve": self.curve is not None,
             "plant": {"kind": self.plant.kind, **self.plant.stats()},
             "commands": self.server.stats() if self.server is not None else {},
             "telemetry": self.publisher.stats() if self.publisher is not None else {},
@@ -372,7 +446,11 @@ class RtDaemon:
             "safety": asdict(self.safety), "daemon": asdict(self.config), "tasks": task_catalog(),
             "endpoints": {"command": self.server.endpoint if self.server else None,
                           "telemetry": self.publisher.endpoint if self.publisher else None},
-            "limits": {"max_request_bytes": MAX_REQUEST_BYTES},
+            "limits": {"max_request_bytes": MAX_REQUEST_BYTES, "rate_limit": self.security.rate_limit,
+                       "rate_burst": self.security.rate_burst,
+                       "lease_timeout_s": self.security.lease_timeout},
+            "security": {"curve": self.curve is not None,
+                         "fault_injection": self.config.allow_fault_injection},
             "plant": {"kind": self.plant.kind, "options": _plain_options(self.plant_options)},
             "faults": {FAULT_NAMES[c]: m for c, m in FAULT_MEANINGS.items()},
         }
@@ -380,8 +458,9 @@ class RtDaemon:
     # ---------------------------------------------------------------- commands (server thread)
 
     def handle(self, request: Request) -> Any:
-        """CommandHandler: one validated request -> plain result, or CommandRejected."""
-        return self._handlers[request.cmd](request.args)
+        """CommandHandler: one validated request -> plain result, or CommandRejected. The server has
+        applied the rate limit and the lease gate already."""
+        return self._handlers[request.cmd](request)
 
     def _mode(self) -> int:
         return int(self.buffers.D[D_MODE])
@@ -466,10 +545,11 @@ class RtDaemon:
     def _result(self, ack: Ack, **extra: Any) -> dict[str, Any]:
         return {"mode": MODE_NAMES.get(ack.mode, str(ack.mode)), "seq": ack.seq, **extra}
 
-    def _simple(self, cmd: int, name: str) -> Callable[[dict[str, Any]], Any]:
-        return lambda args: self._result(self._submit(name, cmd))
+    def _simple(self, cmd: int, name: str) -> Callable[[Request], Any]:
+        return lambda request: self._result(self._submit(name, cmd))
 
-    def _start(self, args: dict[str, Any]) -> dict[str, Any]:
+    def _start(self, request: Request) -> dict[str, Any]:
+        args = request.args
         mode = self._mode()
         if mode not in CMD_MODES[CMD_START]:
             raise CommandRejected(INVALID_STATE, f"'start' is not accepted in mode {MODE_NAMES[mode]} "
@@ -489,8 +569,9 @@ class RtDaemon:
         return self._result(ack, task=args["task"], duration=traj.duration, samples=len(traj),
                             limits_lifted=traj.limits_lifted)
 
-    def _estop(self, args: dict[str, Any]) -> dict[str, Any]:
+    def _estop(self, request: Request) -> dict[str, Any]:
         """Never queued behind other commands: a flag the next cycle reads."""
+        args = request.args
         D = self.buffers.D
         before = D[D_ESTOP_COUNT]
         self._ack_event.clear()
@@ -507,24 +588,65 @@ class RtDaemon:
         return {"mode": MODE_NAMES[self._mode()], "received_seq": received, "latched_seq": latched,
                 "latency_cycles": latched - received}
 
-    def _reset(self, args: dict[str, Any]) -> dict[str, Any]:
+    def _reset(self, request: Request) -> dict[str, Any]:
         cleared = self.fault_text(self.buffers.D.copy()) or ("ESTOP" if self._mode() == MODE_ESTOP else "")
         ack = self._submit("reset", CMD_RESET)
         self._estop_reason = None
         return self._result(ack, cleared=cleared)
 
-    def _heartbeat(self, args: dict[str, Any]) -> dict[str, Any]:
-        """Liveness; with deadman=arm it arms (and later heartbeats refresh) the deadman."""
+    def _heartbeat(self, request: Request) -> dict[str, Any]:
+        """Liveness; with deadman=arm it arms (and later heartbeats refresh) the deadman. The lease
+        view tells a holder whether its token is still good (the server renewed it already)."""
         D = self.buffers.D
         timeout = self.safety.heartbeat_timeout
-        deadman = args.get("deadman")
+        deadman = request.args.get("deadman")
         if deadman == "disarm":
             D[D_HB_ARMED] = 0.0
         elif deadman == "arm" or D[D_HB_ARMED]:
             D[D_HB_DEADLINE] = self.now() + timeout
             D[D_HB_ARMED] = 1.0
         return {"protocol": PROTOCOL_VERSION, "t": self.now(),
-                "deadman": {"armed": bool(D[D_HB_ARMED]), "timeout_s": timeout}}
+                "deadman": {"armed": bool(D[D_HB_ARMED]), "timeout_s": timeout},
+                "lease": self.lease.view(request.lease, request.user)}
+
+    def _lease(self, request: Request) -> dict[str, Any]:
+        if request.args["action"] == "acquire":
+            return self.lease.acquire(request.client, request.lease, request.user)
+        return self.lease.release(request.lease, request.user)
+
+    def _inject_fault(self, request: Request) -> dict[str, Any]:
+        """Test facility: break the plant or stall the loop from the next cycle on; the reply names
+        that cycle (`seq`), so a test can count the cycles to the fault exactly."""
+        if not self.config.allow_fault_injection:
+            raise CommandRejected(REJECTED, "fault injection is a test facility, disabled here; enable it "
+                                  "with [daemon] allow_fault_injection = true (never on a patient)")
+        if not self._running:
+            raise CommandRejected(BUSY, "the RT loop is not running (starting up or shutting down)")
+        args = request.args
+        fault = args["fault"]
+        joint = args["joint"] - 1 if "joint" in args else None
+        if fault == "stall":
+            if "stall_us" not in args:
+                raise CommandRejected(BAD_ARGS, "stall needs stall_us (and cycles, default 1)")
+
+            def apply() -> None:
+                self._stall_ns, self._stall_left = args["stall_us"] * 1000, args.get("cycles", 1)
+        elif fault in self.plant.FAULTS:
+            def apply() -> None:
+                self.plant.inject_fault(fault, joint, args.get("counts", 0), args.get("cycles"))
+        else:
+            raise CommandRejected(BAD_ARGS, f"the {self.plant.kind} plant cannot inject {fault!r}; it offers "
+                                  f"{', '.join(self.plant.FAULTS) or 'nothing'} (and the daemon: stall)")
+        inj = _Injection(apply)
+        if self._injection is not None:
+            raise CommandRejected(BUSY, "a fault injection is still pending")
+        self._injection = inj
+        if not inj.done.wait(self.config.ack_timeout_s):
+            self._injection = None
+            raise CommandRejected(TIMEOUT, "the RT loop did not take the injection; check status")
+        if inj.error is not None:
+            raise CommandRejected(BAD_ARGS, inj.error)
+        return {"fault": fault, "seq": inj.seq, "mode": MODE_NAMES[self._mode()]}
 
     def _apply_controller(self, name: str, cmd: int, config: ControllerConfig, label: str) -> Ack:
         ack = self._submit(name, cmd, stage=lambda: self.buffers.stage_controller(config))
@@ -532,7 +654,8 @@ class RtDaemon:
         self.controller_label = label
         return ack
 
-    def _set_gains(self, args: dict[str, Any]) -> dict[str, Any]:
+    def _set_gains(self, request: Request) -> dict[str, Any]:
+        args = request.args
         changes = {k: tuple(args[k]) for k in ("kp", "kd") if k in args}
         try:
             config = self.controller.with_changes(**changes)
@@ -544,7 +667,8 @@ class RtDaemon:
         ramp = self.safety.gain_ramp_time if ack.mode in TORQUE_MODES else 0.0
         return self._result(ack, kp=list(config.kp), kd=list(config.kd), ramp_s=ramp)
 
-    def _set_controller(self, args: dict[str, Any]) -> dict[str, Any]:
+    def _set_controller(self, request: Request) -> dict[str, Any]:
+        args = request.args
         name, cov = args.get("preset"), args.get("covariances")
         for n in (name, cov):
             if n is not None and n not in PRESETS:

@@ -1,10 +1,12 @@
 """Configuration of the RT daemon: the `[daemon]` settings and the whole TOML file of `itbot rt --config`.
 
 The file holds the physical sections of `rt_core.params` (robot, joint1, joint2, amplifier, timing) and
-the daemon's own: `[daemon]` (`DaemonConfig`), `[safety]` (`rt_core.safety.SafetyConfig`),
-`[controller]` (a preset plus overrides of `rt_core.control.ControllerConfig`) and `[plant]` (`kind`
-plus the backend's options, checked later by `drivers.open_plant`). Every key is validated here;
-anything unknown or ill-typed raises `ConfigError` with one line naming the section, key and rule.
+the daemon's own: `[daemon]` (`DaemonConfig`), `[security]` (`SecurityConfig`: CURVE keys, lease,
+rate limit), `[safety]` (`rt_core.safety.SafetyConfig`), `[controller]` (a preset plus overrides of
+`rt_core.control.ControllerConfig`) and `[plant]` (`kind` plus the backend's options, checked later
+by `drivers.open_plant`). An endpoint that is not loopback needs the CURVE keys (`check_exposure`).
+Every key is validated here; anything unknown or ill-typed raises `ConfigError` with one line naming
+the section, key and rule.
 docs/DAEMON.md lists every key.
 """
 
@@ -12,7 +14,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +24,7 @@ from rt_core.protocol import DEFAULT_COMMAND_ENDPOINT, DEFAULT_TELEMETRY_ENDPOIN
 from rt_core.safety import SafetyConfig, SafetyConfigError
 
 PHYSICAL_SECTIONS = ("robot", "joint1", "joint2", "amplifier", "timing")
-SECTIONS = (*PHYSICAL_SECTIONS, "daemon", "safety", "controller", "plant")
+SECTIONS = (*PHYSICAL_SECTIONS, "daemon", "security", "safety", "controller", "plant")
 
 
 class ConfigError(ValueError):
@@ -37,7 +39,7 @@ def _d(default: Any, kind: str, doc: str, lo: float = -math.inf, hi: float = mat
 class DaemonConfig:
     """How the daemon runs: endpoints, real-time setup, command handling (SI units)."""
 
-    command_endpoint: str = _d(DEFAULT_COMMAND_ENDPOINT, "endpoint", "REP socket for commands (loopback/ipc)")
+    command_endpoint: str = _d(DEFAULT_COMMAND_ENDPOINT, "endpoint", "REP socket for commands")
     telemetry_endpoint: str = _d(DEFAULT_TELEMETRY_ENDPOINT, "endpoint", "XPUB socket for telemetry")
     priority: int | None = _d(None, "int?", "SCHED_FIFO priority of the RT thread (needs privileges)", 1, 99)
     cpu: int | None = _d(None, "int?", "pin the RT thread to this CPU", 0, 4095)
@@ -48,11 +50,12 @@ class DaemonConfig:
     ack_timeout_s: float = _d(0.1, "float", "longest wait for the RT loop to take a command (s)", 0.005, 5.0)
     status_interval_s: float = _d(0.1, "float", "period of the itbot/status message (s)", 0.01, 10.0)
     allow_limits_lifted: bool = _d(False, "bool", "accept tasks that leave the joint limits (simulation)")
+    telemetry_nodrop: bool = _d(False, "bool", "XPUB_NODROP: a batch goes to every subscriber or none "
+                                "(exact drop count; a stalled subscriber then costs everyone)")
+    allow_fault_injection: bool = _d(False, "bool", "TEST FACILITY: accept the inject_fault command")
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            object.__setattr__(self, f.name, _check(f"[daemon] {f.name}", value, f.metadata))
+        _check_fields(self, "daemon")
 
     @classmethod
     def from_mapping(cls, values: dict[str, Any]) -> DaemonConfig:
@@ -66,12 +69,58 @@ class DaemonConfig:
         return DaemonConfig(**merged)
 
 
+@dataclass(frozen=True)
+class SecurityConfig:
+    """CURVE keys (both or neither), the control lease and the per-client rate limit."""
+
+    server_secret_key: str | None = _d(None, "path?", "zmq.auth secret certificate of the daemon (mode 0600)")
+    allowed_clients: str | None = _d(None, "path?", "directory of allowed client public keys (*.key)")
+    lease_timeout: float = _d(3.0, "float", "a lease not renewed for this long ends (s)", 0.1, 600.0)
+    rate_limit: float = _d(500.0, "float", "requests/s per client, sustained (estop is never limited)",
+                           1.0, 1e6)
+    rate_burst: int = _d(500, "int", "requests a client may send at once", 1, 1_000_000)
+
+    def __post_init__(self) -> None:
+        _check_fields(self, "security")
+        if (self.server_secret_key is None) != (self.allowed_clients is None):
+            raise ConfigError("[security] server_secret_key and allowed_clients go together (CURVE needs the "
+                              "daemon's key and the allow-list of client keys)")
+
+    @property
+    def curve(self) -> bool:
+        return self.server_secret_key is not None
+
+    @classmethod
+    def from_mapping(cls, values: dict[str, Any]) -> SecurityConfig:
+        _known("security", values, {f.name for f in fields(cls)})
+        return cls(**values)
+
+
+def check_exposure(daemon: DaemonConfig, security: SecurityConfig) -> None:
+    """Loopback by default: an endpoint other addresses can reach needs CURVE keys (ConfigError)."""
+    for name in ("command_endpoint", "telemetry_endpoint"):
+        endpoint = getattr(daemon, name)
+        if not is_local_endpoint(endpoint) and not security.curve:
+            raise ConfigError(f"[daemon] {name} = {endpoint!r} is reachable from other hosts: set [security] "
+                              "server_secret_key and allowed_clients (CURVE; create them with: itbot keys "
+                              "generate), or bind tcp://127.0.0.1 / ipc://")
+
+
+def _check_fields(obj: Any, section: str) -> None:
+    for f in fields(obj):
+        object.__setattr__(obj, f.name, _check(f"[{section}] {f.name}", getattr(obj, f.name), f.metadata))
+
+
 def _check(where: str, value: Any, m: dict[str, Any]) -> Any:
     kind = m["kind"]
     if kind == "endpoint":
-        if not isinstance(value, str) or not is_local_endpoint(value):
-            raise ConfigError(f"{where} = {value!r}: must be a tcp:// loopback address or ipc:// path "
-                              "(version 1 has no authentication)")
+        transport, sep, rest = value.partition("://") if isinstance(value, str) else ("", "", "")
+        if not (sep and rest and transport in ("tcp", "ipc")):
+            raise ConfigError(f"{where} = {value!r}: must be tcp://HOST:PORT or ipc://PATH")
+        return value
+    if kind == "path?":
+        if value is not None and not (isinstance(value, str) and value):
+            raise ConfigError(f"{where} = {value!r}: must be a file or directory name")
         return value
     if kind == "bool":
         if not isinstance(value, bool):
@@ -79,14 +128,14 @@ def _check(where: str, value: Any, m: dict[str, Any]) -> Any:
         return value
     if kind == "int?" and value is None:
         return None
-    if kind == "int?":
+    if kind in ("int", "int?"):
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{where} = {value!r}: must be an integer")
     elif isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ConfigError(f"{where} = {value!r}: must be a finite number")
     if not m["lo"] <= value <= m["hi"]:
         raise ConfigError(f"{where} = {value!r}: must be in [{m['lo']:g}, {m['hi']:g}]")
-    return value if kind == "int?" else float(value)
+    return value if kind in ("int", "int?") else float(value)
 
 
 def _known(section: str, values: Any, valid: set[str]) -> None:
@@ -128,6 +177,7 @@ class RtConfig:
     controller_label: str = "tuned"
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
     plant_kind: str = "virtual"
     plant_options: dict[str, Any] = field(default_factory=dict)
     physical_overrides: bool = False  # the file changed physical parameters
@@ -151,6 +201,8 @@ def parse_config(data: dict[str, Any], source: str = "config") -> RtConfig:
         except (SafetyConfigError, TypeError) as exc:
             raise ConfigError(str(exc)) from None
         daemon = DaemonConfig.from_mapping(data.get("daemon", {}))
+        security = SecurityConfig.from_mapping(data.get("security", {}))
+        check_exposure(daemon, security)
         raw = data.get("plant", {})
         _known("plant", raw, set(raw) if isinstance(raw, dict) else set())
         plant = dict(raw)
@@ -159,7 +211,7 @@ def parse_config(data: dict[str, Any], source: str = "config") -> RtConfig:
             raise ConfigError(f"[plant] kind = {kind!r}: must be a plant name such as virtual, fpga or can")
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
-    return RtConfig(params, controller, label, safety, daemon, kind, plant, bool(physical))
+    return RtConfig(params, controller, label, safety, daemon, security, kind, plant, bool(physical))
 
 
 def load_config(path: str | Path | None) -> RtConfig:
@@ -173,4 +225,10 @@ def load_config(path: str | Path | None) -> RtConfig:
         raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
-    return parse_config(data, str(path))
+    cfg = parse_config(data, str(path))
+    if not cfg.security.curve:
+        return cfg
+    here = Path(path).parent  # key paths are relative to the file that names them
+    security = replace(cfg.security, server_secret_key=str(here / cfg.security.server_secret_key),
+                       allowed_clients=str(here / cfg.security.allowed_clients))
+    return replace(cfg, security=security)

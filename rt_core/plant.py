@@ -124,6 +124,16 @@ class Plant(ABC):
         set sensors[SENS_FRESH] = 0 and leave the other slots as they were. Raises PlantError only
         when the plant is not open (a programming error, not a runtime condition)."""
 
+    FAULTS: tuple[str, ...] = ()
+    """Faults `inject_fault` can simulate (the names of rt_core.protocol.INJECTABLE_FAULTS)."""
+
+    def inject_fault(self, fault: str, joint: int | None = None, counts: int = 0,
+                     cycles: int | None = None) -> None:
+        """Test hook: simulate `fault` (one of FAULTS) from the next exchange on, on joint 0 or 1
+        (None: both, or joint 0 for per-drive faults); `counts` and `cycles` as the fault needs.
+        Called between two exchanges, from the RT thread. Raises PlantError when not supported."""
+        raise PlantError(f"the {self.kind} plant cannot simulate faults")
+
     def stats(self) -> dict[str, float]:
         """Backend counters (timeouts, stale replies, ...) as plain numbers, for status reports."""
         return {}

@@ -49,8 +49,8 @@ REJECTED = "REJECTED"  # refused for another reason (e.g. an active fault still 
 TOO_LARGE = "TOO_LARGE"  # the request frame exceeds the size limit
 BUSY = "BUSY"  # the daemon cannot take the command now (e.g. a previous one is still pending)
 TIMEOUT = "TIMEOUT"  # the RT loop did not acknowledge the command in time
-NOT_CONTROLLER = "NOT_CONTROLLER"  # reserved: the client does not hold the control lease
-RATE_LIMITED = "RATE_LIMITED"  # reserved: the client exceeds its request rate
+NOT_CONTROLLER = "NOT_CONTROLLER"  # another client holds the control lease
+RATE_LIMITED = "RATE_LIMITED"  # the client exceeds its request rate
 INTERNAL = "INTERNAL"  # a bug on the daemon side; the server keeps serving
 ERROR_CODES = frozenset({
     BAD_MSGPACK, NOT_A_MAP, BAD_REQUEST, UNKNOWN_COMMAND, BAD_ARGS, INVALID_STATE, REJECTED, TOO_LARGE,
@@ -96,7 +96,8 @@ class Arg:
     """One argument of a command.
 
     kind: "name" (lower-case name: letters, digits, "_" and "-"), "text" (free string), "choice"
-    (one of `choices`), "vec2" (list of exactly two numbers in [lo, hi], converted to float),
+    (one of `choices`), "int" (an integer in [lo, hi]; not bool, not float),
+    "vec2" (list of exactly two numbers in [lo, hi], converted to float),
     "params" (free-form map, checked for plainness and finiteness only; its meaning is the
     handler's business).
     """
@@ -114,8 +115,8 @@ class CommandSpec:
     """A command's arguments and the daemon modes it is expected to be accepted in.
 
     `modes` is the protocol's expectation, the daemon's state machine is the authority.
-    `needs_lease` marks the commands that will require the control lease (a later issue);
-    e-stop never will.
+    `needs_lease` marks the commands that need the control lease's token while a client holds it
+    (docs/PROTOCOL.md section 8); e-stop never does.
     """
 
     name: str
@@ -127,14 +128,21 @@ class CommandSpec:
 
 
 _GAIN = dict(lo=0.0, hi=GAIN_MAX)
+# inject_fault names: virtual plant sensor faults, CAN virtual-drive faults, and the daemon's own stall
+INJECTABLE_FAULTS = ("none", "freeze", "nan", "inf", "jump", "stale", "drive_fault", "heartbeat", "tpdo_drop",
+                     "tpdo_corrupt", "error_frames", "bus_off", "stall")
 COMMANDS: dict[str, CommandSpec] = {c.name: c for c in (
     CommandSpec("status", "daemon mode, faults, controller, task and loop statistics", needs_lease=False),
     CommandSpec("get_config", "parameters, controller configuration, endpoints and limits",
                 needs_lease=False),
     CommandSpec("heartbeat", "liveness check; deadman=arm arms the daemon's deadman, which every later "
-                "heartbeat refreshes (HEARTBEAT_LOST fault when one is late); will renew the control lease",
+                "heartbeat refreshes (HEARTBEAT_LOST fault when one is late); with the lease token it renews "
+                "the control lease",
                 args={"deadman": Arg("choice", choices=("arm", "disarm"),
                                      doc="arm or disarm the deadman (timeout: [safety] heartbeat_timeout)")},
+                needs_lease=False),
+    CommandSpec("lease", "acquire (or renew) the control lease, returning its token, or release it",
+                args={"action": Arg("choice", required=True, choices=("acquire", "release"))},
                 needs_lease=False),
     CommandSpec("enable", "enable the drives and hold the current position", (MODE_IDLE,)),
     CommandSpec("disable", "disable the drives (torque off)", (MODE_ENABLED,)),
@@ -157,13 +165,22 @@ COMMANDS: dict[str, CommandSpec] = {c.name: c for c in (
                 {"kind": Arg("choice", required=True, choices=("fbc", "fbc_dfk")),
                  "preset": Arg("name", doc="gains and covariances of this preset, e.g. tuned, paper"),
                  "covariances": Arg("name", doc="DFK covariances of another preset")}),
+    CommandSpec("inject_fault", "TEST FACILITY, refused unless [daemon] allow_fault_injection = true: break "
+                "the plant's sensors or drives, or stall the RT loop, between two cycles",
+                args={"fault": Arg("choice", required=True, choices=INJECTABLE_FAULTS),
+                      "joint": Arg("int", lo=1, hi=2, doc="joint 1 or 2; absent: both (per-drive faults: 1)"),
+                      "counts": Arg("int", lo=-1_000_000, hi=1_000_000, doc="jump: hall counts added"),
+                      "cycles": Arg("int", lo=1, hi=100_000, doc="stall, tpdo_*, error_frames: for this many "
+                                    "cycles (tpdo_drop without it: for good)"),
+                      "stall_us": Arg("int", lo=1, hi=1_000_000, doc="stall: sleep this long per cycle")}),
 )}
 
 
 @dataclass(frozen=True)
 class Request:
     """A validated request. `args` holds only schema-checked values (numbers as float);
-    `peer` is filled in by the server from the transport (never from the wire)."""
+    `peer` (the TCP peer address) and `user` (the CURVE public key, z85, when authenticated) are
+    filled in by the server from the transport, never from the message."""
 
     cmd: str
     args: dict[str, Any]
@@ -171,6 +188,7 @@ class Request:
     client: str | None = None
     lease: str | None = None
     peer: str | None = None
+    user: str | None = None
 
 
 def _kind_name(value: Any) -> str:
@@ -266,6 +284,12 @@ def _check_arg(name: str, value: Any, arg: Arg) -> Any:
     if arg.kind == "choice":
         if _check_string(name, value, MAX_NAME_LEN) not in arg.choices:
             raise ProtocolError(BAD_ARGS, f"{name}: {value!r} not one of {list(arg.choices)}")
+        return value
+    if arg.kind == "int":
+        if not _is_int(value):
+            raise ProtocolError(BAD_ARGS, f"{name}: expected an integer, got {_kind_name(value)}")
+        if not arg.lo <= value <= arg.hi:
+            raise ProtocolError(BAD_ARGS, f"{name}: {value} outside [{arg.lo:g}, {arg.hi:g}]")
         return value
     if arg.kind == "vec2":
         if not isinstance(value, list) or len(value) != 2:
@@ -514,7 +538,7 @@ class SeqTracker:
 
 def is_local_endpoint(endpoint: str) -> bool:
     """True for ipc://, inproc:// and tcp:// on a loopback address: the only endpoints that may be
-    bound without authentication (CURVE comes with a later issue)."""
+    bound without CURVE authentication."""
     transport, sep, rest = endpoint.partition("://")
     if not sep:
         return False

@@ -1,8 +1,10 @@
 """The daemon's command endpoint: a ZeroMQ REP socket served by one non-RT thread.
 
-The thread decodes and validates each request with `rt_core.protocol`, hands valid ones to a
-`CommandHandler` (the daemon implements it) and always answers: protocol violations, handler
-refusals and handler bugs all become error replies, and nothing a client sends can stop the thread.
+The thread decodes and validates each request with `rt_core.protocol`, applies the access rules
+(per-client rate limit, control lease: `rt_core.security`), hands valid ones to a `CommandHandler`
+(the daemon implements it) and always answers: protocol violations, refusals and handler bugs all
+become error replies, and nothing a client sends can stop the thread. With CURVE keys the socket
+admits only allow-listed clients, whose public key becomes the request's `user`.
 The RT loop never touches this socket; the handler passes commands to it through the daemon's
 "latest command" slot.
 """
@@ -19,9 +21,11 @@ import zmq
 
 from rt_core.protocol import (
     BAD_REQUEST,
+    COMMANDS,
     DEFAULT_COMMAND_ENDPOINT,
     INTERNAL,
     MAX_REQUEST_BYTES,
+    RATE_LIMITED,
     ProtocolError,
     Request,
     decode_request,
@@ -29,6 +33,7 @@ from rt_core.protocol import (
     encode_reply_ok,
     is_local_endpoint,
 )
+from rt_core.security import CurveKeys, LeaseManager, RateLimiter
 
 log = logging.getLogger(__name__)
 
@@ -52,15 +57,22 @@ class CommandHandler(Protocol):
 
 
 class CommandServer:
-    """Serves requests on a REP socket until `stop()`; counts requests and error codes."""
+    """Serves requests on a REP socket until `stop()`; counts requests and error codes.
+
+    `limiter` (per client identity, never for estop) and `lease` (commands marked needs_lease) are
+    checked before the handler runs; `curve` makes the socket a CURVE server (the context needs a
+    running ZAP authenticator, `rt_core.security.start_authenticator`)."""
 
     def __init__(self, handler: CommandHandler, endpoint: str = DEFAULT_COMMAND_ENDPOINT, *,
                  context: zmq.Context | None = None, max_request_bytes: int = MAX_REQUEST_BYTES,
-                 poll_ms: int = 50, allow_remote: bool = False) -> None:
-        if not allow_remote and not is_local_endpoint(endpoint):
-            raise ValueError(f"refusing to bind {endpoint}: not loopback and there is no authentication "
-                             "yet (pass allow_remote=True to override)")
+                 poll_ms: int = 50, allow_remote: bool = False, curve: CurveKeys | None = None,
+                 lease: LeaseManager | None = None, limiter: RateLimiter | None = None) -> None:
+        if not (allow_remote or curve) and not is_local_endpoint(endpoint):
+            raise ValueError(f"refusing to bind {endpoint}: not loopback and no CURVE keys")
         self.handler = handler
+        self.curve = curve
+        self.lease = lease
+        self.limiter = limiter
         self.max_request_bytes = max_request_bytes
         self._requested_endpoint = endpoint
         self._context = context
@@ -82,6 +94,8 @@ class CommandServer:
         sock = self._context.socket(zmq.REP)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.MAXMSGSIZE, HARD_LIMIT_FACTOR * self.max_request_bytes)
+        if self.curve is not None:
+            self.curve.apply_server(sock)
         try:
             sock.bind(self._requested_endpoint)
         except zmq.ZMQError:
@@ -120,15 +134,20 @@ class CommandServer:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def process(self, frames: list[bytes], peer: str | None = None) -> bytes:
+    def process(self, frames: list[bytes], peer: str | None = None, user: str | None = None) -> bytes:
         """One request message (its frames) to its reply frame; never raises."""
         self.requests += 1
         req_id = None
         try:
-            if len(frames) != 1:
-                raise ProtocolError(BAD_REQUEST, f"a request is one frame, got {len(frames)}")
-            request = replace(decode_request(frames[0], self.max_request_bytes), peer=peer)
+            try:
+                if len(frames) != 1:
+                    raise ProtocolError(BAD_REQUEST, f"a request is one frame, got {len(frames)}")
+                request = replace(decode_request(frames[0], self.max_request_bytes), peer=peer, user=user)
+            except ProtocolError:
+                self._throttle(user or f"?@{peer}")  # garbage counts against its sender too
+                raise
             req_id = request.id
+            self._admit(request)
             return encode_reply_ok(req_id, self.handler.handle(request))
         except ProtocolError as exc:  # includes CommandRejected
             self.errors[exc.code] += 1
@@ -137,6 +156,22 @@ class CommandServer:
             log.exception("internal error while handling a request (id %r)", req_id)
             self.errors[INTERNAL] += 1
             return encode_reply_error(req_id, INTERNAL, f"{type(exc).__name__}: {exc}")
+
+    def _throttle(self, identity: str) -> None:
+        if self.limiter is not None and not self.limiter.allow(identity):
+            raise ProtocolError(RATE_LIMITED, f"more than {self.limiter.rate:g} requests/s (burst "
+                                f"{self.limiter.burst:g}) from {identity[:64]}; slow down (estop is never "
+                                "limited)")
+
+    def _admit(self, request: Request) -> None:
+        """Rate limit (an e-stop never waits for anything), then the lease gate; a request carrying
+        the valid lease token renews the lease."""
+        if request.cmd != "estop":
+            self._throttle(request.user or f"{request.client}@{request.peer}")
+        if self.lease is not None:
+            if COMMANDS[request.cmd].needs_lease:
+                self.lease.check(request.lease, request.user)
+            self.lease.touch(request.lease, request.user)
 
     def _serve(self) -> None:
         sock = self._socket
@@ -148,8 +183,9 @@ class CommandServer:
                 if not poller.poll(self._poll_ms):
                     continue
                 frames = sock.recv_multipart(copy=False)
-                peer = _peer_address(frames[0])
-                reply = self.process([f.bytes for f in frames], peer)
+                peer = _frame_property(frames[0], "Peer-Address")
+                user = _frame_property(frames[0], "User-Id") if self.curve is not None else None
+                reply = self.process([f.bytes for f in frames], peer, user)
                 sock.send(reply)
         except zmq.ZMQError as exc:  # the socket itself is broken (clients cannot cause this)
             if exc.errno != zmq.ETERM:
@@ -159,10 +195,11 @@ class CommandServer:
             self._socket = None
 
 
-def _peer_address(frame: zmq.Frame) -> str | None:
-    """The peer's address when the transport reports it (tcp), for logs and per-client limits."""
+def _frame_property(frame: zmq.Frame, name: str) -> str | None:
+    """A message property when the transport reports it: Peer-Address (tcp), User-Id (the CURVE key
+    the ZAP handler authenticated), for the lease and per-client limits."""
     try:
-        return frame.get("Peer-Address")
+        return frame.get(name) or None
     except zmq.ZMQError:
         return None
 

@@ -41,6 +41,7 @@ from rt_core.protocol import (
     is_local_endpoint,
     to_plain,
 )
+from rt_core.security import CurveKeys
 
 log = logging.getLogger(__name__)
 
@@ -177,11 +178,12 @@ def rows_to_samples(rows: np.ndarray) -> list[dict[str, Any]]:
 class TelemetryPublisher:
     """Publishes the ring on "itbot/state" (batches, every cycle) and a status map on "itbot/status".
 
-    Sends never block. With `count_drops` (default) the socket is an XPUB with XPUB_NODROP: a batch
-    that does not fit the high-water mark of a subscriber is not sent at all and counted in
-    `dropped_samples` (every subscriber then sees the same seq gap; one stalled subscriber causes
-    gaps for all until it catches up or disconnects). Without it the socket behaves like plain PUB:
-    each subscriber loses its own overflow silently (visible to it as seq gaps, not counted here).
+    Sends never block. By default the XPUB behaves like plain PUB: a subscriber that does not keep
+    up loses its own overflow (visible to it as seq gaps, `SeqTracker`), and every other subscriber,
+    a lossless recorder included, still gets every batch. With `count_drops` the socket uses
+    XPUB_NODROP: a batch that does not fit the high-water mark of any one subscriber is sent to none
+    and counted in `dropped_samples`, so one stalled subscriber causes gaps for all until it catches
+    up or disconnects (exact drop accounting at the publisher, bought with that coupling).
 
     In the RT process this thread holds the GIL for about 100 us per 20-sample batch (read,
     convert, pack) and releases it while sending and sleeping.
@@ -191,11 +193,13 @@ class TelemetryPublisher:
                  status_snapshot: Callable[[], dict[str, Any]] | None = None,
                  endpoint: str = DEFAULT_TELEMETRY_ENDPOINT, *, context: zmq.Context | None = None,
                  interval: float = 0.005, status_interval: float = 0.1, max_batch: int = 20,
-                 sndhwm: int = 100, sndbuf: int = 256 * 1024, count_drops: bool = True,
-                 allow_remote: bool = False, clock: Callable[[], float] = time.monotonic) -> None:
-        if not allow_remote and not is_local_endpoint(endpoint):
-            raise ValueError(f"refusing to bind {endpoint}: not loopback and there is no authentication "
-                             "yet (pass allow_remote=True to override)")
+                 sndhwm: int = 100, sndbuf: int = 256 * 1024, count_drops: bool = False,
+                 allow_remote: bool = False, curve: CurveKeys | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if not (allow_remote or curve) and not is_local_endpoint(endpoint):
+            raise ValueError(f"refusing to bind {endpoint}: not loopback and no CURVE keys")
+        self.curve = curve
+        self.count_drops = count_drops
         self.reader = RingReader(ring, ring_seq)
         self.status_snapshot = status_snapshot
         self.interval = interval
@@ -214,7 +218,7 @@ class TelemetryPublisher:
         self.endpoint: str | None = None
         self.samples_sent = 0
         self.batches_sent = 0
-        self.dropped_samples = 0  # not sent: subscriber high-water mark reached (count_drops only)
+        self.dropped_samples = 0  # not sent: a subscriber's high-water mark reached (count_drops only)
         self.status_sent = 0
         self.status_dropped = 0
         self.status_errors = 0  # status_snapshot raised or returned something not plain
@@ -232,7 +236,7 @@ class TelemetryPublisher:
                 "dropped_samples": self.dropped_samples, "overrun_samples": self.overrun_samples,
                 "status_sent": self.status_sent, "status_dropped": self.status_dropped,
                 "status_errors": self.status_errors, "subscribe_events": self.subscribe_events,
-                "polls": self.polls}
+                "polls": self.polls, "drops_counted": self.count_drops}
 
     def open(self) -> None:
         """Create and bind the socket (in the caller's thread, so a busy port raises here)."""
@@ -243,6 +247,8 @@ class TelemetryPublisher:
         sock = self._context.socket(zmq.XPUB)
         for opt, value in self._sockopts.items():
             sock.setsockopt(opt, value)
+        if self.curve is not None:
+            self.curve.apply_server(sock)
         try:
             sock.bind(self._requested_endpoint)
         except zmq.ZMQError:

@@ -3,7 +3,7 @@
 The arm is mounted horizontally here so that it stays where it is while the drives are off (with the
 default vertical mounting it falls in IDLE, which tests/test_cycle.py covers); the deadline and
 silence limits are raised because this shared machine stalls processes for tens of ms at times, and
-those checks are tested exactly in tests/test_cycle.py.
+those checks are tested exactly in tests/test_cycle.py. The helpers live in tests/rtd.py.
 """
 
 import math
@@ -12,198 +12,14 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import msgpack
 import numpy as np
 import pytest
-import zmq
-
-from rt_core.model import inverse_kinematics
+from rtd import FPGA_SAFETY, MODE, PHYSICS, TASK, Daemon, assert_gap_free, children, free_port
 
 pytestmark = pytest.mark.slow
-
-MODE = {"IDLE": 0, "ENABLED": 1, "RUNNING": 2, "STOPPING": 3, "FAULT": 4, "ESTOP": 5}
-START = inverse_kinematics((0.15, 0.25), 1)  # the simple task's start point
-TASK = {"task": "simple", "params": {"move_time": 1.0, "dwell": 0.2}}
-PHYSICS = '[robot]\nmounting = "horizontal"\n'
-CONFIG = PHYSICS + "[safety]\nmissed_deadlines = 100000\nsilence_cycles = {silence}\n{extra}"
-# A starved FPGA-sim process freezes virtual time (it runs only the newest queued step) while the RT
-# side keeps predicting real-time motion: after a long freeze the innovation and following error grow
-# although nothing is wrong with the robot. The fpga tests tolerate that; test_cycle.py tests the checks.
-FPGA_SAFETY = "innovation_counts = 300\nfollowing_error = 0.3\n"
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def children(pid):
-    """PIDs whose parent is `pid` (from /proc)."""
-    out = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as fh:
-                    if int(fh.read().rsplit(")", 1)[1].split()[1]) == pid:
-                        out.append(int(entry))
-            except (OSError, IndexError, ValueError):
-                pass
-    return out
-
-
-class Collector(threading.Thread):
-    """Subscribes to itbot/state and keeps (seq, mode, tau1, tau2, err1, err2, fault) per sample."""
-
-    def __init__(self, ctx, endpoint):
-        super().__init__(daemon=True)
-        self.sock = ctx.socket(zmq.SUB)
-        self.sock.setsockopt(zmq.RCVHWM, 100000)
-        self.sock.setsockopt(zmq.LINGER, 0)
-        self.sock.setsockopt(zmq.SUBSCRIBE, b"itbot/state")
-        self.sock.connect(endpoint)
-        self.rows = []
-        self.stop = threading.Event()
-
-    def run(self):
-        while not self.stop.is_set():
-            if not self.sock.poll(50):
-                continue
-            topic, payload = self.sock.recv_multipart()
-            for s in msgpack.unpackb(payload, raw=False):
-                err = (s["q_true"][0] - s["q_ref"][0], s["q_true"][1] - s["q_ref"][1])
-                self.rows.append((s["seq"], s["mode"], s["tau"][0], s["tau"][1], *err, s["fault"]))
-        self.sock.close()
-
-    def array(self):
-        return np.array(list(self.rows), dtype=float).reshape(-1, 7)
-
-    def wait_for(self, n=1, timeout=20.0):
-        deadline = time.monotonic() + timeout
-        while len(self.rows) < n:
-            assert time.monotonic() < deadline, "no telemetry"
-            time.sleep(0.01)
-
-    def until(self, seq, timeout=20.0):
-        """All rows up to cycle `seq` (the subscriber may lag behind the daemon)."""
-        deadline = time.monotonic() + timeout
-        while not self.rows or self.rows[-1][0] < seq:
-            assert time.monotonic() < deadline, f"telemetry did not reach seq {seq}"
-            time.sleep(0.01)
-        return self.array()
-
-
-class Daemon:
-    def __init__(self, tmp_path, *args, silence=100, safety=""):
-        self.cmd = f"tcp://127.0.0.1:{free_port()}"
-        self.tel = f"tcp://127.0.0.1:{free_port()}"
-        config = tmp_path / "rt.toml"
-        config.write_text(CONFIG.format(silence=silence, extra=safety))
-        self.log = open(tmp_path / "daemon.log", "w+")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "itbot", "rt", "--config", str(config), "--command-endpoint", self.cmd,
-             "--telemetry-endpoint", self.tel, "--plant-opt", f"q0=[{START[0]}, {START[1]}]", *args],
-            stdout=self.log, stderr=subprocess.STDOUT)
-        self.ctx = zmq.Context()
-        self.req = None
-        self._new_req()
-        self.telemetry = Collector(self.ctx, self.tel)
-        self.telemetry.start()
-
-    def _new_req(self):
-        if self.req is not None:
-            self.req.close(0)
-        self.req = self.ctx.socket(zmq.REQ)
-        self.req.setsockopt(zmq.RCVTIMEO, 5000)
-        self.req.setsockopt(zmq.LINGER, 0)
-        self.req.connect(self.cmd)
-
-    def raw(self, *frames):
-        self.req.send_multipart(list(frames))
-        return msgpack.unpackb(self.req.recv(), raw=False)
-
-    def call(self, cmd, args=None, **extra):
-        msg = {"cmd": cmd, "client": "test", **extra}
-        if args is not None:
-            msg["args"] = args
-        return self.raw(msgpack.packb(msg, use_bin_type=True))
-
-    def ok(self, cmd, args=None):
-        reply = self.call(cmd, args)
-        assert reply["ok"], reply
-        return reply["result"]
-
-    def error(self, cmd, args=None):
-        reply = self.call(cmd, args)
-        assert not reply["ok"], reply
-        return reply["error"]["code"]
-
-    def status(self):
-        return self.ok("status")
-
-    def wait_ready(self, timeout=120.0):
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            assert self.proc.poll() is None, self.output()
-            try:
-                s = self.status()
-                if s["running"] and s["estimator_ready"]:
-                    return s
-            except zmq.Again:
-                self._new_req()
-            time.sleep(0.05)
-        raise AssertionError("daemon not ready: " + self.output())
-
-    def wait_mode(self, mode, timeout=30.0):
-        deadline = time.monotonic() + timeout
-        while (s := self.status())["mode"] != mode:
-            assert time.monotonic() < deadline, f"mode {s['mode']}, want {mode}: {s['fault']}"
-            time.sleep(0.02)
-        return s
-
-    def output(self):
-        self.log.flush()
-        self.log.seek(0)
-        return self.log.read()
-
-    def terminate(self):
-        """SIGTERM: exit status 0, sockets closed, no child process left."""
-        kids = children(self.proc.pid)
-        self.proc.send_signal(signal.SIGTERM)
-        rc = self.proc.wait(30)
-        self.close()
-        assert rc == 0, self.output()
-        time.sleep(0.2)
-        for pid in kids:
-            assert not running(pid), f"child {pid} left behind"
-        return kids
-
-    def close(self):
-        self.telemetry.stop.set()
-        self.telemetry.join(2)
-        self.req.close(0)
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        self.ctx.term()
-        self.log.close()
-
-
-def running(pid):
-    """True if process `pid` exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
-def assert_gap_free(rows):
-    seqs = rows[:, 0]
-    assert len(seqs) > 100 and np.all(np.diff(seqs) == 1), f"gaps at {np.flatnonzero(np.diff(seqs) != 1)[:5]}"
 
 
 def run_task(d, max_error, typical_error):
@@ -378,6 +194,16 @@ def _cli(*args, timeout=60):
     ("[daemon]\nspin = 1\n", (), "unknown key [daemon] spin"),
     ("", ("--plant-opt", "q0=[1, 2, 3]"), "option q0"),
     ("", ("--can-interface", "vcan0"), "applies to the can plant only"),
+    ("[robot\n", (), "is not valid TOML"),
+    ('[daemon]\ntelemetry_endpoint = "tcp://0.0.0.0:5556"\n', (), "reachable from other hosts"),
+    ('[daemon]\ncommand_endpoint = "udp://x"\n', (), "must be tcp://HOST:PORT or ipc://PATH"),
+    ('[daemon]\nallow_fault_injection = "yes"\n', (), "must be true or false"),
+    ("[security]\nrate_limit = 0\n", (), "[security] rate_limit = 0"),
+    ('[security]\nserver_secret_key = "no.key"\nallowed_clients = "none"\n', (), "cannot read a zmq.auth"),
+    ("", ("--plant", "nope"), "unknown plant kind 'nope'"),
+    ("", ("--duration", "-1"), "--duration -1.0"),
+    ("", ("--parent-pid", "1"), "--parent-pid 1: not this process's parent"),
+    ("", ("--priority", "x"), "invalid int value"),
 ])
 def test_bad_configuration_exits_2_with_one_line_and_binds_nothing(tmp_path, content, args, text):
     port = free_port()
@@ -387,3 +213,19 @@ def test_bad_configuration_exits_2_with_one_line_and_binds_nothing(tmp_path, con
     assert r.returncode == 2 and text in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))  # nothing was bound
+
+
+def test_bad_configuration_starts_no_child_process(tmp_path):
+    """The spawned FPGA process would be the child: validation fails before the plant is opened."""
+    marker = f"ipc://{tmp_path}/never-spawned"
+    config = tmp_path / "bad.toml"
+    config.write_text("[safety]\nfollowing_error = 5\n")
+    r = _cli("--config", str(config), "--plant", "fpga", "--plant-opt", "spawn=true", "--plant-opt",
+             f"endpoint={marker}")
+    assert r.returncode == 2 and "[safety] following_error" in r.stderr, r.stderr
+    for entry in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as fh:
+                assert marker.encode() not in fh.read(), f"process {entry} was started"
+        except OSError:
+            pass

@@ -522,3 +522,26 @@ def test_lost_daemon_shows_banner_disables_commands_and_reconnects(browser, tmp_
             page.close()
         assert server.stop() == 0
         d.stop()
+
+
+@needs_daemon
+def test_the_dashboard_commands_under_the_lease_and_its_estop_needs_none(fresh):
+    """Another client holds the lease: the buttons get NOT_CONTROLLER (409), the E-STOP works. Then
+    the dashboard takes the lease for its own commands, and the other client is the one refused."""
+    from hmi.client import DaemonError
+
+    server, client = fresh
+    client.acquire_lease()
+    status, body = api(server.url, "/api/disable", {})
+    assert status == 409 and body["error"]["code"] == "NOT_CONTROLLER", body
+    status, body = api(server.url, "/api/estop", {})
+    assert status == 200 and body["result"]["mode"] == "ESTOP"
+    assert client.reset()["mode"] == "IDLE"
+    client.release_lease()
+    client.wait_ready()
+    status, body = api(server.url, "/api/enable", {})
+    assert status == 200 and body["result"]["mode"] == "ENABLED", body
+    assert client.status()["lease"]["holder"].startswith("hmi-web-")
+    with pytest.raises(DaemonError) as exc:
+        client.disable()
+    assert exc.value.code == "NOT_CONTROLLER"

@@ -595,6 +595,32 @@ class CanPlant(Plant):
                 self.virtual_drives.close()
         self._heartbeat_task = self._network = self._bus = None
 
+    FAULTS = ("drive_fault", "heartbeat", "tpdo_drop", "tpdo_corrupt", "error_frames", "bus_off")
+
+    def inject_fault(self, fault: str, joint: int | None = None, counts: int = 0,
+                     cycles: int | None = None) -> None:
+        """Plant interface to the virtual drives' fault hooks (only with virtual_drive=True):
+        drive_fault (EMCY overcurrent), heartbeat (the drive stops producing it), tpdo_drop (for
+        `cycles` SYNCs, None: for good), tpdo_corrupt (wrong DLC), error_frames, bus_off."""
+        vd = self.virtual_drives
+        if vd is None:
+            raise PlantError("can plant: fault injection needs the virtual drives (virtual_drive=true)")
+        k = joint or 0
+        if fault == "drive_fault":
+            vd.inject_fault(k)
+        elif fault == "heartbeat":
+            vd.stop_heartbeat(k)
+        elif fault == "tpdo_drop":
+            vd.drop_tpdos(k, cycles)
+        elif fault == "tpdo_corrupt":
+            vd.corrupt_tpdos(k, cycles or 1)
+        elif fault == "error_frames":
+            vd.inject_error_frames(cycles or 1)
+        elif fault == "bus_off":
+            vd.inject_error_frames(bus_off=True)
+        else:
+            raise PlantError(f"can plant: unknown fault {fault!r}; valid: {', '.join(self.FAULTS)}")
+
     def stats(self) -> dict[str, float]:
         out = {name: float(v) for name, v in self._counts.items()}
         out["fault_code"] = float(self.fault.code if self.fault is not None else 0)

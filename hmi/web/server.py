@@ -7,6 +7,11 @@ talks to the daemon has its own socket, so none waits behind another: the teleme
 whole 1 kHz stream, keeps one sample per 1/rate s), the status poller (liveness, mode, catalog), the
 command worker, and the e-stop worker, which does nothing else: a slow or stuck command, a closed
 websocket or a poller that believes the daemon is gone never delays an e-stop.
+
+Commands go out under the dashboard's control lease (docs/PROTOCOL.md section 8): acquired (or
+renewed) before each command, kept alive by the status poller, which carries the token, and given
+back when the dashboard stops. While another client holds the lease the page gets NOT_CONTROLLER;
+the e-stop needs no lease.
 """
 
 from __future__ import annotations
@@ -53,7 +58,7 @@ COLUMNS = ("t", "seq", "mode", "fault", "q_ref1", "q1", "q_ref2", "q2", "err1", 
            "tau1", "tau2", "fx", "fy")  # one point: angles and errors (q_ref - q) in deg, N m, N
 SIMPLE_COMMANDS = ("enable", "disable", "stop", "reset")
 HTTP_STATUS = {"BAD_ARGS": 400, NO_REPLY: 503, "NO_DAEMON": 503, "TIMEOUT": 504, "INTERNAL": 502,
-               "BAD_MESSAGE": 502}  # others (INVALID_STATE, REJECTED, BUSY): 409
+               "BAD_MESSAGE": 502, "RATE_LIMITED": 429}  # others (INVALID_STATE, NOT_CONTROLLER, ...): 409
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
 
 
@@ -136,13 +141,15 @@ class Decimator:
 
 
 class TelemetryPump:
-    """Thread reading every telemetry sample as it comes (a slow reader makes the daemon's publisher
-    drop batches for every subscriber, docs/PROTOCOL.md section 4) and keeping the decimated points
-    of the last `window` s, each with an increasing id. `epoch` counts daemon restarts (time going
-    back): a restart clears the history, and the page its plots."""
+    """Thread reading every telemetry sample as it comes (a slow reader loses samples, docs/PROTOCOL.md
+    section 4) and keeping the decimated points of the last `window` s, each with an increasing id.
+    `epoch` counts daemon restarts (time going back): a restart clears the history, and the page its
+    plots."""
 
-    def __init__(self, endpoint: str, rate: float, window: float) -> None:
+    def __init__(self, endpoint: str, rate: float, window: float,
+                 sockopts: dict[int, Any] | None = None) -> None:
         self.endpoint = endpoint
+        self.sockopts = sockopts
         self.rate = rate
         self.lock = threading.Lock()
         self.points: deque[tuple[int, list]] = deque(maxlen=max(2, round(rate * window)))
@@ -168,7 +175,7 @@ class TelemetryPump:
             self._thread.join(5.0)
 
     def _run(self) -> None:
-        with TelemetrySubscriber(self.endpoint, (TOPIC_STATE,), rcvhwm=20_000) as sub:
+        with TelemetrySubscriber(self.endpoint, (TOPIC_STATE,), rcvhwm=20_000, sockopts=self.sockopts) as sub:
             while not self._stop.is_set():
                 try:
                     msg = sub.recv(100)
@@ -225,9 +232,10 @@ class DaemonLink:
     another daemon may differ. Reconnection is automatic: `hmi.client` re-creates its socket after every
     timeout."""
 
-    def __init__(self, endpoint: str, period: float = POLL_PERIOD, timeout: float = POLL_TIMEOUT) -> None:
+    def __init__(self, endpoint: str, period: float = POLL_PERIOD, timeout: float = POLL_TIMEOUT,
+                 sockopts: dict[int, Any] | None = None) -> None:
         self.period = period
-        self.client = Client(endpoint, timeout, name=f"hmi-web-status-{os.getpid()}")
+        self.client = Client(endpoint, timeout, name=f"hmi-web-status-{os.getpid()}", sockopts=sockopts)
         self.lock = threading.Lock()
         self.connected = False
         self.error: str | None = "not connected yet"
@@ -312,7 +320,8 @@ class Dashboard:
     def __init__(self, endpoint: str = DEFAULT_COMMAND_ENDPOINT,
                  telemetry_endpoint: str = DEFAULT_TELEMETRY_ENDPOINT, *, host: str = DEFAULT_HOST,
                  port: int = DEFAULT_PORT, allow_remote: bool = False, rate: float = DEFAULT_RATE,
-                 window: float = DEFAULT_WINDOW, timeout: float = 2.0) -> None:
+                 window: float = DEFAULT_WINDOW, timeout: float = 2.0,
+                 sockopts: dict[int, Any] | None = None) -> None:
         check_host(host, allow_remote)
         if not 1.0 <= rate <= 100.0:
             raise ValueError(f"--rate {rate:g}: must be in [1, 100] Hz")
@@ -324,10 +333,10 @@ class Dashboard:
         self.host, self.port, self.allow_remote = host, port, allow_remote
         self.rate, self.window = rate, window
         self.url: str | None = None
-        self.pump = TelemetryPump(telemetry_endpoint, rate, window)
-        self.link = DaemonLink(endpoint)
-        self._commands = Client(endpoint, timeout, name=f"hmi-web-{os.getpid()}")
-        self._estop = Client(endpoint, ESTOP_TIMEOUT, name=f"hmi-web-estop-{os.getpid()}")
+        self.pump = TelemetryPump(telemetry_endpoint, rate, window, sockopts)
+        self.link = DaemonLink(endpoint, sockopts=sockopts)
+        self._commands = Client(endpoint, timeout, name=f"hmi-web-{os.getpid()}", sockopts=sockopts)
+        self._estop = Client(endpoint, ESTOP_TIMEOUT, name=f"hmi-web-estop-{os.getpid()}", sockopts=sockopts)
         self._command_worker = ThreadPoolExecutor(1, thread_name_prefix="itbot-web-command")
         self._estop_worker = ThreadPoolExecutor(1, thread_name_prefix="itbot-web-estop")
         self._estop_pending: asyncio.Future | None = None
@@ -419,12 +428,20 @@ class Dashboard:
         return _error(503, "NO_DAEMON", f"no RT daemon answers at {self.endpoint} ({self.link.error}); "
                                         "commands are disabled until it is back")
 
+    def _as_controller(self, call: Callable[[], Any]) -> Any:
+        """Acquire or renew the lease (NOT_CONTROLLER while another client holds it), then `call`;
+        the status poller carries the token from then on, which keeps the lease alive."""
+        self._commands.acquire_lease()
+        self.link.client.lease = self._commands.lease
+        return call()
+
     async def _command(self, cmd: str, call: Callable[[], Any]) -> web.Response:
         """Run one daemon command on the command worker; the daemon's refusal becomes the reply."""
         if not self.link.connected:
             return self._no_daemon()
         try:
-            result = await asyncio.get_running_loop().run_in_executor(self._command_worker, call)
+            loop = asyncio.get_running_loop()
+            result = await loop.run_in_executor(self._command_worker, self._as_controller, call)
         except DaemonError as exc:
             return _error(HTTP_STATUS.get(exc.code, 409), exc.code, exc.message)
         finally:

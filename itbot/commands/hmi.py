@@ -30,6 +30,10 @@ def _common_options(p: argparse.ArgumentParser, suppress: bool) -> None:
                    help="seconds to wait for each reply (default 2)")
     p.add_argument("--json", action="store_true", default=default(False),
                    help="print one JSON object (results and errors) for scripts")
+    p.add_argument("--server-key", default=default(None), metavar="FILE",
+                   help="CURVE: the daemon's public key file (server.key); needs --client-key")
+    p.add_argument("--client-key", default=default(None), metavar="FILE",
+                   help="CURVE: this client's secret key file (NAME.key_secret, in the daemon's allow-list)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -135,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
 def _client(args: argparse.Namespace):  # noqa: ANN202 - hmi.client.Client, imported lazily
     from hmi.client import Client
 
-    return Client(args.endpoint, args.timeout, telemetry_endpoint=args.telemetry_endpoint)
+    return Client(args.endpoint, args.timeout, telemetry_endpoint=args.telemetry_endpoint,
+                  server_key=args.server_key, client_key=args.client_key)
 
 
 # --- actions ------------------------------------------------------------------------------------
@@ -341,11 +346,15 @@ def _web(args: argparse.Namespace) -> int:
     import json
     import sys
 
+    from hmi.client import curve_options
     from hmi.web.server import Dashboard, is_loopback_host, serve
 
+    if (args.server_key is None) != (args.client_key is None):
+        raise ValueError("CURVE needs both --server-key and --client-key")
+    sockopts = curve_options(args.server_key, args.client_key) if args.server_key else None
     dashboard = Dashboard(args.endpoint, args.telemetry_endpoint, host=args.host, port=args.port,
                           allow_remote=args.allow_remote, rate=args.rate, window=args.window,
-                          timeout=args.timeout)
+                          timeout=args.timeout, sockopts=sockopts)
     if not is_loopback_host(args.host):
         print(f"warning: listening on {args.host}: anyone who can reach this port can move the robot",
               file=sys.stderr)

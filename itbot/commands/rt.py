@@ -28,13 +28,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--can-channel", metavar="CH", help="can plant: channel (e.g. can0, vcan0)")
     p.add_argument("--virtual-drive", action="store_true", default=None,
                    help="can plant: emulate the drives on the bus (no hardware)")
-    p.add_argument("--command-endpoint", metavar="E", help="command REP endpoint (default tcp://127.0.0.1:5555)")
+    p.add_argument("--command-endpoint", metavar="E",
+                   help="command REP endpoint (default tcp://127.0.0.1:5555; not loopback: needs [security] "
+                        "CURVE keys)")
     p.add_argument("--telemetry-endpoint", metavar="E",
                    help="telemetry PUB endpoint (default tcp://127.0.0.1:5556)")
     p.add_argument("--priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 (needs privileges)")
     p.add_argument("--cpu", type=int, metavar="N", help="pin the RT thread to CPU N")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (tests, benchmarks)")
     p.add_argument("--quiet", action="store_true", help="no start-up banner or summary on stderr")
+    p.add_argument("--parent-pid", type=int, metavar="PID",
+                   help="stop (torque off) when process PID is no longer the parent, e.g. a killed launcher")
     p.set_defaults(handler=run)
 
 
@@ -69,19 +73,31 @@ def plant_options(args: argparse.Namespace, kind: str, base: dict[str, Any]) -> 
 
 def build(args: argparse.Namespace) -> tuple[Any, Any]:
     """Validate everything and construct (no I/O): returns (daemon, duration)."""
+    import os
+
     from itbot.cli import CliError
-    from rt_core.daemon_config import ConfigError, load_config
+    from rt_core.daemon_config import ConfigError, check_exposure, load_config
     from rt_core.plant import PlantError
+    from rt_core.security import SecurityError, load_server_keys
 
     if args.duration is not None and not (math.isfinite(args.duration) and 0 < args.duration <= 86400):
         raise CliError(f"--duration {args.duration}: must be a number of seconds in (0, 86400]")
+    if args.parent_pid is not None and args.parent_pid != os.getppid():
+        raise CliError(f"--parent-pid {args.parent_pid}: not this process's parent ({os.getppid()})")
     try:
         cfg = load_config(args.config)
         daemon_cfg = cfg.daemon.with_changes(command_endpoint=args.command_endpoint,
                                              telemetry_endpoint=args.telemetry_endpoint,
                                              priority=args.priority, cpu=args.cpu)
+        check_exposure(daemon_cfg, cfg.security)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
+    curve = None
+    if cfg.security.curve:
+        try:
+            curve = load_server_keys(cfg.security.server_secret_key, cfg.security.allowed_clients)
+        except SecurityError as exc:
+            raise CliError(f"[security] {exc}") from None
     if daemon_cfg.command_endpoint == daemon_cfg.telemetry_endpoint:
         raise CliError(f"command and telemetry endpoints must differ (both {daemon_cfg.command_endpoint})")
     kind = args.plant or cfg.plant_kind
@@ -106,7 +122,8 @@ def build(args: argparse.Namespace) -> tuple[Any, Any]:
         print("[itbot rt] warning: the spawned FPGA process uses default physics; pass "
               "--plant-opt config=FILE with the same parameter sections to match", file=sys.stderr)
     daemon = RtDaemon(plant, cfg.params, cfg.controller, cfg.safety, daemon_cfg,
-                      controller_label=cfg.controller_label, plant_options=options, quiet=args.quiet)
+                      controller_label=cfg.controller_label, plant_options=options, quiet=args.quiet,
+                      security=cfg.security, curve=curve, parent_pid=args.parent_pid)
     return daemon, args.duration
 
 

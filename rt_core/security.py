@@ -1,0 +1,224 @@
+"""Who may talk to the daemon and how much: CURVE keys, the control lease, per-client rate limits.
+
+- CURVE (ZeroMQ's elliptic-curve encryption and authentication): the daemon's key pair from a
+  `zmq.auth` secret certificate, an allow-list directory of client public certificates, enforced by
+  a `zmq.auth.ThreadAuthenticator` on the daemon's context. Required for any non-loopback endpoint;
+  `itbot keys generate` writes the files.
+- `LeaseManager`: one controlling client at a time. While a lease is held, commands that move or
+  configure the robot need its token; it ends on `release`, or when its holder sends nothing carrying
+  the token for `lease_timeout` seconds (a dead or disconnected HMI: REP sockets cannot see
+  disconnects, the timeout can). The e-stop never needs it.
+- `RateLimiter`: a token bucket per client identity, so a runaway script cannot keep the command
+  thread (and the GIL the RT loop needs) busy. The e-stop is never limited.
+
+docs/RELIABILITY.md describes the security model; docs/PROTOCOL.md section 8 the wire side.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import secrets
+import stat
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zmq
+import zmq.auth
+from zmq.auth.thread import ThreadAuthenticator
+
+from rt_core.protocol import NOT_CONTROLLER, ProtocolError
+
+MAX_BUCKETS = 1024  # client identities tracked by the rate limiter; the least recently seen go first
+
+
+class SecurityError(ValueError):
+    """Key files that cannot be used; one line naming the file and what is wrong."""
+
+
+@dataclass(frozen=True)
+class CurveKeys:
+    """The daemon's CURVE key pair (z85 bytes) and the allow-list directory of client public keys."""
+
+    public: bytes
+    secret: bytes
+    allowed_clients: str
+
+    def apply_server(self, sock: zmq.Socket) -> None:
+        """Make `sock` a CURVE server (before bind)."""
+        sock.setsockopt(zmq.CURVE_SERVER, 1)
+        sock.setsockopt(zmq.CURVE_PUBLICKEY, self.public)
+        sock.setsockopt(zmq.CURVE_SECRETKEY, self.secret)
+
+
+def load_server_keys(secret_file: str | Path, allowed_clients: str | Path) -> CurveKeys:
+    """Read the daemon's secret certificate and check the allow-list directory; SecurityError says
+    what to fix. A secret readable by group or others is refused, as ssh refuses such keys."""
+    path = Path(secret_file)
+    try:
+        mode = path.stat().st_mode
+        public, secret = zmq.auth.load_certificate(path)
+    except (OSError, ValueError) as exc:
+        raise SecurityError(f"server_secret_key {path}: cannot read a zmq.auth certificate ({exc}); "
+                            "create one with: itbot keys generate") from None
+    if not secret:
+        raise SecurityError(f"server_secret_key {path}: holds no secret key (a public .key file?); "
+                            "use the .key_secret file")
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise SecurityError(f"server_secret_key {path}: readable by others (mode {stat.S_IMODE(mode):o}); "
+                            f"chmod 600 {path}")
+    folder = Path(allowed_clients)
+    if not folder.is_dir():
+        raise SecurityError(f"allowed_clients {folder}: not a directory of client public keys (*.key)")
+    if not any(folder.glob("*.key")):
+        raise SecurityError(f"allowed_clients {folder}: holds no client public key (*.key); "
+                            "add one with: itbot keys generate --name CLIENT")
+    return CurveKeys(public, secret, str(folder))
+
+
+def start_authenticator(context: zmq.Context, keys: CurveKeys) -> ThreadAuthenticator:
+    """ZAP handler for `context`: CURVE clients whose public key is in the allow-list directory
+    (read once, at start). Start it before binding: a CURVE socket without a ZAP handler would admit
+    any client that knows the server's public key."""
+    auth = ThreadAuthenticator(context)
+    auth.start()
+    auth.configure_curve(domain="*", location=keys.allowed_clients)
+    return auth
+
+
+def generate_keys(directory: str | Path, name: str) -> tuple[Path, Path]:
+    """A key pair DIR/NAME.key (public) and DIR/NAME.key_secret (mode 0600); never overwrites."""
+    folder = Path(directory)
+    folder.mkdir(parents=True, exist_ok=True)
+    public, secret = folder / f"{name}.key", folder / f"{name}.key_secret"
+    for p in (public, secret):
+        if p.exists():
+            raise SecurityError(f"{p} exists already; remove it or choose another --name")
+    old = os.umask(0o077)  # the secret file is never readable by others, not even for a moment
+    try:
+        pub, sec = zmq.auth.create_certificates(folder, name)
+    finally:
+        os.umask(old)
+    os.chmod(sec, 0o600)
+    os.chmod(pub, 0o644)
+    return Path(pub), Path(sec)
+
+
+# ------------------------------------------------------------------ the control lease
+
+
+class LeaseManager:
+    """At most one controller. Called from the command thread only (status reads a snapshot)."""
+
+    def __init__(self, timeout: float, clock: Callable[[], float] = time.monotonic) -> None:
+        if not (timeout > 0 and math.isfinite(timeout)):
+            raise ValueError(f"lease timeout must be a positive number of seconds, got {timeout!r}")
+        self.timeout = timeout
+        self.clock = clock
+        self.token: str | None = None
+        self.holder: str | None = None
+        self.user: str | None = None  # the CURVE key of the holder, when authenticated
+        self.expires = -math.inf
+        self.granted = 0
+        self.expired = 0
+
+    def active(self) -> bool:
+        """True while a lease is held and not timed out (an expired one is dropped here)."""
+        if self.token is not None and self.clock() > self.expires:
+            self.token = self.holder = self.user = None
+            self.expired += 1
+        return self.token is not None
+
+    def is_holder(self, token: str | None, user: str | None) -> bool:
+        """The token is the live lease's (and, with CURVE, comes from the key that acquired it)."""
+        return self.active() and token is not None and secrets.compare_digest(token, self.token) \
+            and user == self.user
+
+    def touch(self, token: str | None, user: str | None) -> None:
+        """Any request carrying the valid token renews the lease."""
+        if self.is_holder(token, user):
+            self.expires = self.clock() + self.timeout
+
+    def check(self, token: str | None, user: str | None) -> None:
+        """For commands that need the lease: allowed when nobody holds one, or for the holder."""
+        if self.active() and not self.is_holder(token, user):
+            raise self._refusal()
+
+    def _refusal(self) -> ProtocolError:
+        return ProtocolError(NOT_CONTROLLER, f"{self.holder} holds the control lease (for "
+                             f"{self.expires - self.clock():.1f} s unless renewed); read-only commands and "
+                             "estop remain available")
+
+    def acquire(self, client: str | None, token: str | None, user: str | None) -> dict[str, Any]:
+        """A new lease when none is held, a renewal for the holder, else NOT_CONTROLLER."""
+        if not self.is_holder(token, user):
+            if self.active():
+                raise self._refusal()
+            self.token = secrets.token_urlsafe(18)
+            self.holder = client or "anonymous"
+            self.user = user
+            self.granted += 1
+        self.expires = self.clock() + self.timeout
+        return {"token": self.token, "holder": self.holder, "timeout_s": self.timeout}
+
+    def release(self, token: str | None, user: str | None) -> dict[str, Any]:
+        """End the lease; only its holder may (an expired or absent lease: nothing to do)."""
+        if not self.active():
+            return {"released": False, "holder": None}
+        if not self.is_holder(token, user):
+            raise self._refusal()
+        self.token = self.holder = self.user = None
+        self.expires = -math.inf
+        return {"released": True, "holder": None}
+
+    def view(self, token: str | None, user: str | None) -> dict[str, Any]:
+        """What a client may know: who holds it, whether it is theirs, time left."""
+        held = self.active()
+        return {"holder": self.holder, "yours": self.is_holder(token, user),
+                "expires_in_s": max(0.0, self.expires - self.clock()) if held else None,
+                "timeout_s": self.timeout}
+
+    def snapshot(self) -> dict[str, Any]:
+        """For status (any thread): the holder, never the token."""
+        holder = self.holder if self.token is not None and self.clock() <= self.expires else None
+        return {"holder": holder, "timeout_s": self.timeout, "granted": self.granted, "expired": self.expired}
+
+
+# ------------------------------------------------------------------ rate limits
+
+
+class RateLimiter:
+    """Token bucket per identity: `rate` requests per second sustained, `burst` at once."""
+
+    def __init__(self, rate: float, burst: int, clock: Callable[[], float] = time.monotonic,
+                 max_buckets: int = MAX_BUCKETS) -> None:
+        if not (rate > 0 and burst >= 1):
+            raise ValueError(f"need rate > 0 and burst >= 1, got {rate!r}, {burst!r}")
+        self.rate = float(rate)
+        self.burst = float(burst)
+        self.clock = clock
+        self.max_buckets = max_buckets
+        self._buckets: OrderedDict[str, list[float]] = OrderedDict()  # key -> [tokens, last time]
+        self.limited = 0
+
+    def allow(self, key: str) -> bool:
+        """Take one token from `key`'s bucket; False (and counted) when it is empty."""
+        now = self.clock()
+        bucket = self._buckets.get(key)
+        if bucket is None:
+            if len(self._buckets) >= self.max_buckets:
+                self._buckets.popitem(last=False)
+            bucket = self._buckets[key] = [self.burst, now]
+        else:
+            self._buckets.move_to_end(key)
+            bucket[0] = min(self.burst, bucket[0] + (now - bucket[1]) * self.rate)
+            bucket[1] = now
+        if bucket[0] >= 1.0:
+            bucket[0] -= 1.0
+            return True
+        self.limited += 1
+        return False

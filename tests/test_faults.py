@@ -1,0 +1,466 @@
+"""Fault injection against the real daemon subprocess (docs/RELIABILITY.md has the table).
+
+Faults are injected with the daemon's test facility (`inject_fault`, enabled by `[daemon]
+allow_fault_injection = true` in the test's configuration): the RT thread applies it between two
+cycles and the reply names the first cycle it affects, so the cycles from the fault to zero torque
+are counted exactly from the telemetry. Processes are killed and stopped with real signals. Every
+test checks: the expected mode and fault code, zero torque from the latching cycle on, the daemon
+still answering, and the telemetry seq stream intact (gap-free) through the fault.
+
+Measured cycle counts are printed (`pytest -s tests/test_faults.py`) and written up in
+docs/RELIABILITY.md.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+from rtd import FPGA_SAFETY, MODE, PHYSICS, TASK, Daemon, assert_gap_free, children, running
+
+from drivers.can.plant import CAN_FAULT_BUS_OFF, CAN_FAULT_EMCY, CAN_FAULT_HEARTBEAT, CAN_FAULT_TPDO_MISSING
+from hmi.recording import check_continuity, read_recording
+
+pytestmark = pytest.mark.slow
+
+MISSED = 20  # consecutive missed deadlines that fault (the default; smaller ones trip on this noisy machine)
+SILENCE = 20  # the default: the virtual plant runs in lockstep, it is never starved
+FAULT_CONFIG = PHYSICS + f"""
+[daemon]
+allow_fault_injection = true
+[security]
+lease_timeout = 1.0
+[safety]
+missed_deadlines = {MISSED}
+silence_cycles = {{silence}}
+{{safety}}"""
+TORQUE_MODES = (MODE["ENABLED"], MODE["RUNNING"], MODE["STOPPING"])
+MEASURED = {}  # fault -> cycles from the first affected cycle to the first zero-torque FAULT sample
+
+
+def report(name, cycles, code):
+    MEASURED[name] = cycles
+    print(f"\n[fault] {name}: {code} after {cycles} cycles")
+
+
+def inject(d, fault, **args):
+    """The first cycle the fault affects."""
+    return d.ok("inject_fault", {"fault": fault, **args})["seq"]
+
+
+def enable(d, task=False):
+    d.ok("enable")
+    d.wait_mode("ENABLED")
+    if task:
+        reply = d.call("start", TASK)
+        assert reply["ok"] and reply["result"]["mode"] == "RUNNING", (reply, d.status()["fault"])
+        time.sleep(0.4)
+
+
+def recover(d):
+    """Clear injected faults, e-stop (any mode) and reset to IDLE (retrying while the cause is still
+    going away)."""
+    d.ok("inject_fault", {"fault": "none"})
+    d.ok("estop", {"reason": "test cleanup"})
+    deadline = time.monotonic() + 10
+    while d.status()["mode"] != "IDLE":
+        reply = d.call("reset")
+        assert reply["ok"] or reply["error"]["code"] == "REJECTED", reply
+        assert time.monotonic() < deadline, reply
+        time.sleep(0.05)
+    d.wait_ready()
+
+
+def check_fault(d, first_seq, code, seq0):
+    """Waits for FAULT with `code`; checks the telemetry from `seq0` on: torque modes and no fault
+    before `first_seq`, FAULT with zero torque from the latching cycle on, no gap. Returns the
+    cycles from `first_seq` to the fault (0: the first affected cycle already has zero torque)."""
+    s = d.wait_mode("FAULT", timeout=10)
+    assert s["fault"]["code"] == code, s["fault"]
+    fault_seq = s["fault"]["seq"]
+    rows = d.telemetry.until(fault_seq + 50)
+    rows = rows[rows[:, 0] >= seq0]
+    assert rows[0, 0] == seq0 and np.all(np.diff(rows[:, 0]) == 1)  # data intact up to and through the fault
+    before, after = rows[rows[:, 0] < fault_seq], rows[rows[:, 0] >= fault_seq]
+    assert np.all(np.isin(before[:, 1], TORQUE_MODES)) and np.all(before[:, 6] == 0)
+    assert after[0, 0] == fault_seq and np.all(after[:, 1] == MODE["FAULT"]) and np.all(after[:, 2:4] == 0)
+    assert fault_seq >= first_seq
+    assert d.status()["running"]  # the daemon is alive and answering
+    return int(fault_seq - first_seq)
+
+
+@pytest.fixture(scope="module")
+def d(tmp_path_factory):
+    daemon = Daemon(tmp_path_factory.mktemp("faults"), config=FAULT_CONFIG.format(silence=SILENCE, safety=""))
+    daemon.wait_ready()
+    daemon.telemetry.wait_for(10)
+    yield daemon
+    if MEASURED:
+        print("\n[fault] measured:", MEASURED)
+    daemon.terminate()
+
+
+@pytest.fixture
+def idle(d):
+    """The shared daemon in IDLE before, and recovered after, each test."""
+    assert d.status()["mode"] == "IDLE"
+    yield d
+    recover(d)
+
+
+# ------------------------------------------------------------------ sensor and drive faults (virtual plant)
+
+
+@pytest.mark.parametrize("fault,args,code,task,bound", [
+    ("nan", {"joint": 2}, "SENSOR_INVALID", False, 0),
+    ("inf", {}, "SENSOR_INVALID", False, 0),
+    ("jump", {"joint": 1, "counts": 200}, "INNOVATION", False, 0),
+    ("stale", {}, "PLANT_SILENT", True, SILENCE),
+    ("drive_fault", {}, "PLANT_FAULT", True, 0),
+])
+def test_sensor_and_drive_faults_stop_the_torque(idle, fault, args, code, task, bound):
+    d = idle
+    enable(d, task)
+    seq0 = d.status()["seq"]
+    first = inject(d, fault, **args)
+    cycles = check_fault(d, first, code, seq0)
+    assert cycles <= bound
+    report(fault, cycles, code)
+
+
+def test_frozen_sensors_mid_task_are_caught_late_by_the_following_error(tmp_path):
+    """A stuck sensor is the hard case: at rest it is undetectable, and while moving the DFK explains
+    the missing motion as a disturbance, so the innovation stays small and the controller pushes the
+    real arm on while the reference walks away from the frozen reading; FOLLOWING_ERROR ends it once
+    the reference is 0.05 rad from the frozen angle. Its own daemon: the arm coasts on afterwards.
+    docs/RELIABILITY.md reports the numbers; a plausibility check is the open fix."""
+    d = Daemon(tmp_path, config=FAULT_CONFIG.format(silence=SILENCE, safety=""))
+    try:
+        d.wait_ready()
+        enable(d, task=True)
+        seq0 = d.status()["seq"]
+        first = inject(d, "freeze")
+        cycles = check_fault(d, first, "FOLLOWING_ERROR", seq0)
+        assert cycles <= 1500
+        rows = d.telemetry.until(first + cycles)
+        true_error = np.abs(rows[(rows[:, 0] >= first) & (rows[:, 0] <= first + cycles)][:, 4:6]).max()
+        report("freeze", cycles, "FOLLOWING_ERROR")
+        print(f"[fault] freeze: largest |q_true - q_ref| before the fault {true_error:.3f} rad")
+    finally:
+        d.close()
+
+
+def test_a_small_jump_is_absorbed_not_a_fault(idle):
+    d = idle
+    enable(d)
+    inject(d, "jump", joint=1, counts=10)  # below innovation_counts = 25
+    time.sleep(0.3)
+    s = d.status()
+    assert s["mode"] == "ENABLED" and s["faults"] == []
+
+
+def test_a_rejected_injection_changes_nothing(idle):
+    d = idle
+    reply = d.call("inject_fault", {"fault": "bus_off"})  # a CAN fault on the virtual plant
+    assert reply["error"]["code"] == "BAD_ARGS" and "cannot inject" in reply["error"]["message"]
+    assert d.call("inject_fault", {"fault": "stall"})["error"]["code"] == "BAD_ARGS"  # needs stall_us
+    assert d.status()["mode"] == "IDLE"
+
+
+def test_injection_is_refused_unless_enabled_in_the_configuration(tmp_path):
+    """The facility is off by default: the command exists but is REJECTED."""
+    d = Daemon(tmp_path)
+    try:
+        d.wait_ready()
+        reply = d.call("inject_fault", {"fault": "nan"})
+        assert reply["error"]["code"] == "REJECTED" and "allow_fault_injection" in reply["error"]["message"]
+        assert d.status()["faults"] == []
+    finally:
+        d.close()
+
+
+# ------------------------------------------------------------------ deadlines: stalls and CPU hogs
+
+
+def test_consecutive_stalls_fault_exactly_at_the_limit(idle):
+    """The RT loop sleeps 2.5 ms in each of MISSED cycles: MISSED late cycles in a row, so
+    DEADLINE_MISSED is latched in the MISSED-th, with zero torque."""
+    d = idle
+    enable(d)
+    seq0 = d.status()["seq"]
+    missed0 = d.status()["loop"]["missed"]
+    first = inject(d, "stall", stall_us=2500, cycles=MISSED)
+    cycles = check_fault(d, first, "DEADLINE_MISSED", seq0)
+    assert cycles == MISSED - 1  # latched in the MISSED-th late cycle (0 = the first)
+    rows = d.telemetry.until(first + MISSED)
+    late = rows[(rows[:, 0] >= first) & (rows[:, 0] < first + MISSED)]
+    assert np.all(late[:, 7] > 1000)  # each of them started more than one period late
+    assert d.status()["loop"]["missed"] >= missed0 + MISSED
+    report("stall", cycles, "DEADLINE_MISSED")
+
+
+def test_sigstop_of_the_daemon_is_one_counted_miss_not_a_fault(idle):
+    """SIGSTOP for 0.3 s: one cycle starts >= 0.3 s late, the pacer counts it and skips the grid
+    slots instead of running a burst; one miss is below the limit, so the robot keeps holding."""
+    d = idle
+    enable(d)
+    before = d.status()["loop"]
+    os.kill(d.proc.pid, signal.SIGSTOP)
+    time.sleep(0.3)
+    os.kill(d.proc.pid, signal.SIGCONT)
+    time.sleep(0.2)
+    s = d.status()
+    assert s["mode"] == "ENABLED" and s["faults"] == []
+    assert s["loop"]["missed"] >= before["missed"] + 1 and s["loop"]["skipped"] >= before["skipped"] + 250
+    rows = d.telemetry.until(s["seq"])
+    assert rows[:, 7].max() >= 299_000  # the late cycle is in the telemetry (stopped <= 1 ms early)
+    assert_gap_free(rows)  # seq counts cycles, not grid slots: nothing is lost
+
+
+HOG = "import time\nend = time.monotonic() + {s}\nwhile time.monotonic() < end:\n    pass\n"
+
+
+def test_cpu_hogs_on_both_cores_are_counted_and_fault_only_at_the_limit(idle):
+    """Two busy loops beside the daemon for 3 s: the loop degrades and counts every late cycle; the
+    mode is FAULT (DEADLINE_MISSED) if and only if MISSED late cycles came in a row with torque on."""
+    d = idle
+    enable(d)
+    s0 = d.status()
+    hogs = [subprocess.Popen([sys.executable, "-c", HOG.format(s=3.0)]) for _ in range(os.cpu_count() or 2)]
+    for h in hogs:
+        h.wait(30)
+    s1 = d.status()
+    rows = d.telemetry.until(s1["seq"])
+    window = rows[(rows[:, 0] > s0["seq"]) & (rows[:, 0] < s1["seq"])]
+    assert_gap_free(window)
+    late = window[:, 7] > 1000
+    assert abs((s1["loop"]["missed"] - s0["loop"]["missed"]) - int(late.sum())) <= 2  # snapshot edges
+    run = best = 0
+    for is_late, mode in zip(late, window[:, 1], strict=True):
+        run = run + 1 if is_late and mode in TORQUE_MODES else 0
+        best = max(best, run)
+    if best >= MISSED:
+        assert s1["mode"] == "FAULT" and s1["fault"]["code"] == "DEADLINE_MISSED"
+        fault = window[window[:, 0] >= s1["fault"]["seq"]]
+        assert np.all(fault[:, 2:4] == 0)
+    else:
+        assert s1["mode"] == "ENABLED" and s1["faults"] == []
+    print(f"\n[fault] cpu hogs: {int(late.sum())} late cycles of {len(window)}, longest run {best}, "
+          f"mode {s1['mode']}")
+
+
+# ------------------------------------------------------------------ the HMI dies while it holds the lease
+
+
+HMI = textwrap.dedent("""
+    import sys, time
+    from hmi.client import Client
+    c = Client.connect(sys.argv[1], 2.0, name="doomed-hmi")
+    c.acquire_lease()
+    beat = c.heartbeat_thread(period=0.1, deadman=True)
+    c.enable()
+    c.wait_mode(("ENABLED",), 10)
+    print("ready", flush=True)
+    time.sleep(600)
+""")
+
+
+def test_hmi_killed_while_holding_the_lease_trips_the_deadman_and_frees_the_lease(idle):
+    d = idle
+    hmi = subprocess.Popen([sys.executable, "-c", HMI, d.cmd], stdout=subprocess.PIPE, text=True)
+    try:
+        assert hmi.stdout.readline().strip() == "ready"
+        s = d.status()
+        assert s["mode"] == "ENABLED" and s["lease"]["holder"] == "doomed-hmi" and s["heartbeat"]["armed"]
+        assert d.error("disable") == "NOT_CONTROLLER"  # someone else holds the lease
+        seq0 = s["seq"]
+        hmi.kill()
+        hmi.wait(10)
+        killed = d.status()["seq"]
+        cycles = check_fault(d, killed, "HEARTBEAT_LOST", seq0)
+        assert cycles <= 0.5 / 1e-3 + 100  # heartbeat_timeout (0.5 s) plus a beat period and the kill's delay
+        report("hmi killed (deadman)", cycles, "HEARTBEAT_LOST")
+        deadline = time.monotonic() + 5
+        while d.status()["lease"]["holder"] is not None:  # lease_timeout = 1 s without renewal
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+    finally:
+        hmi.kill()
+        hmi.wait()
+
+
+LAUNCHER = textwrap.dedent("""
+    import sys, time
+    from hmi.launch import DaemonProcess
+    d = DaemonProcess("virtual", ["--config", sys.argv[1]], log_path=sys.argv[2])
+    d.start()
+    print(d.pid, flush=True)
+    time.sleep(600)
+""")
+
+
+def test_a_launcher_killed_outright_cannot_orphan_its_daemon(tmp_path):
+    """`itbot demo` and friends start the daemon with --parent-pid: SIGKILL the launcher (no cleanup
+    runs) and the daemon, now re-parented, stops itself with torque off."""
+    config, log = tmp_path / "rt.toml", tmp_path / "daemon.log"
+    config.write_text(PHYSICS)
+    launcher = subprocess.Popen([sys.executable, "-c", LAUNCHER, str(config), str(log)],
+                                stdout=subprocess.PIPE, text=True)
+    try:
+        pid = int(launcher.stdout.readline())
+        assert running(pid)
+        launcher.kill()
+        launcher.wait(10)
+        deadline = time.monotonic() + 15
+        while running(pid):
+            assert time.monotonic() < deadline, "the orphaned daemon keeps running"
+            time.sleep(0.05)
+        text = log.read_text()
+        assert "parent process" in text and "is gone" in text and "torque off" in text.splitlines()[-1], text
+    finally:
+        launcher.kill()
+        launcher.wait()
+
+
+# ------------------------------------------------------------------ subscribers
+
+
+def test_a_stalled_subscriber_and_a_subscriber_flood_cost_the_others_nothing(idle, tmp_path):
+    """One SUB that never reads (tiny buffers), 50 SUB sockets connecting and disconnecting in a
+    loop, and the MCAP recorder in its own process: the recorder and the test's collector still get
+    every sample, the stalled subscriber's own loss is visible to it as a seq gap, and the loop keeps
+    cycling without a fault."""
+    d = idle
+    enable(d)
+    out = tmp_path / "rec.mcap"
+    recorder = subprocess.Popen([sys.executable, "-m", "itbot", "hmi", "record", str(out), "--duration", "3",
+                                 "--telemetry-endpoint", d.tel, "--endpoint", d.cmd],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    ctx = zmq.Context()
+    stalled = ctx.socket(zmq.SUB)
+    stalled.setsockopt(zmq.RCVHWM, 2)
+    stalled.setsockopt(zmq.RCVBUF, 4096)
+    stalled.setsockopt(zmq.SUBSCRIBE, b"itbot/state")
+    stalled.connect(d.tel)
+    s0 = d.status()
+    flood = 0
+    end = time.monotonic() + 2.5
+    while time.monotonic() < end:
+        socks = [ctx.socket(zmq.SUB) for _ in range(50)]
+        for sock in socks:
+            sock.setsockopt(zmq.SUBSCRIBE, b"")
+            sock.connect(d.tel)
+        time.sleep(0.05)
+        for sock in socks:
+            sock.close(0)
+        flood += 50
+    s1 = d.status()
+    assert recorder.wait(30) == 0, recorder.stderr.read()
+    seqs = [-1]
+    while seqs[-1] < s1["seq"] and stalled.poll(2000):  # what it kept, then the live stream again
+        seqs += [sample["seq"] for sample in msgpack.unpackb(stalled.recv_multipart()[1], raw=False)]
+    seqs = seqs[1:]
+    stalled.close(0)
+    ctx.term()
+    assert s1["mode"] == "ENABLED" and s1["faults"] == [] and s1["seq"] > s0["seq"] + 1000
+    assert s1["telemetry"]["subscribe_events"] >= s0["telemetry"]["subscribe_events"] + flood // 2
+    rows = d.telemetry.until(s1["seq"])
+    assert_gap_free(rows[(rows[:, 0] >= s0["seq"]) & (rows[:, 0] <= s1["seq"])])
+    rec = read_recording(out)
+    cont = check_continuity(rec)
+    assert cont["gaps"] == 0 and len(rec.samples) > 1000, cont
+    assert seqs and np.any(np.diff(seqs) > 1)  # the stalled one lost its own overflow, and can tell
+
+
+# ------------------------------------------------------------------ the FPGA-sim process frozen
+
+
+def test_fpga_process_frozen_faults_then_recovers_after_sigcont(tmp_path):
+    """SIGSTOP of the FPGA-sim process mid-task: PLANT_SILENT after silence_cycles with zero torque;
+    reset is refused while it is stopped and accepted once it runs again (SIGKILL, which cannot
+    recover: tests/test_daemon.py::test_fpga_killed_mid_task_faults_with_zero_torque_and_reset_...)."""
+    silence = 300  # the FPGA process itself gets starved for 100 ms at times on a loaded machine
+    physics = tmp_path / "physics.toml"
+    physics.write_text(PHYSICS)
+    d = Daemon(tmp_path, "--plant", "fpga", "--plant-opt", "spawn=true", "--plant-opt", f"config={physics}",
+               config=FAULT_CONFIG.format(silence=silence, safety=FPGA_SAFETY))
+    try:
+        d.wait_ready()
+        (fpga,) = children(d.proc.pid)
+        enable(d, task=True)
+        seq0 = d.status()["seq"]
+        os.kill(fpga, signal.SIGSTOP)
+        stopped = d.status()["seq"]
+        cycles = check_fault(d, stopped, "PLANT_SILENT", seq0)
+        assert cycles <= silence + 200
+        report("fpga SIGSTOP", cycles, "PLANT_SILENT")
+        assert d.error("reset") == "REJECTED"
+        os.kill(fpga, signal.SIGCONT)
+        deadline = time.monotonic() + 10
+        while (reply := d.call("reset"))["ok"] is False:
+            assert reply["error"]["code"] == "REJECTED" and time.monotonic() < deadline, reply
+            time.sleep(0.05)
+        assert reply["result"]["mode"] == "IDLE"
+        assert_gap_free(d.telemetry.until(d.status()["seq"]))
+    finally:
+        d.close()
+
+
+# ------------------------------------------------------------------ CAN: virtual CiA 402 drives, virtual bus
+
+
+def can_daemon(tmp_path):
+    config = FAULT_CONFIG.format(silence=SILENCE, safety="")
+    d = Daemon(tmp_path, "--plant", "can", "--can-interface", "virtual", "--can-channel",
+               f"faults-{tmp_path.name}", "--virtual-drive", config=config)
+    d.wait_ready()
+    return d
+
+
+def test_can_corrupt_tpdos_and_error_frames_below_the_limits_are_counted_not_faults(tmp_path):
+    """Corrupt TPDOs (wrong DLC) in 2 cycles and error frames in 2 cycles stay below the CAN plant's
+    limits (3 cycles in a row): counted, stale for the RT loop, no fault; TPDOs lost for good are a
+    drive fault (TPDO missing, 3 cycles) and the torque goes off; the latched CAN fault makes reset
+    refuse until the daemon is restarted."""
+    d = can_daemon(tmp_path)
+    try:
+        enable(d, task=True)
+        inject(d, "tpdo_corrupt", joint=2, cycles=2)
+        inject(d, "error_frames", cycles=2)
+        time.sleep(0.2)
+        s = d.status()
+        assert s["mode"] == "RUNNING" and s["faults"] == [], s["fault"]
+        assert s["plant"]["bad_frames"] == 2 and s["plant"]["error_frames"] == 2
+        seq0 = s["seq"]
+        first = inject(d, "tpdo_drop", joint=1)
+        cycles = check_fault(d, first, "PLANT_FAULT", seq0)
+        assert cycles <= 5 and d.status()["plant"]["fault_code"] == CAN_FAULT["tpdo_drop"]
+        report("can tpdo_drop", cycles, "PLANT_FAULT")
+        assert d.error("reset") == "REJECTED"
+    finally:
+        d.close()
+
+
+CAN_FAULT = {"drive_fault": CAN_FAULT_EMCY, "heartbeat": CAN_FAULT_HEARTBEAT, "bus_off": CAN_FAULT_BUS_OFF,
+             "tpdo_drop": CAN_FAULT_TPDO_MISSING, "tpdo_corrupt": CAN_FAULT_TPDO_MISSING}
+
+
+@pytest.mark.parametrize("fault,bound", [("drive_fault", 5), ("heartbeat", 300), ("tpdo_corrupt", 5),
+                                         ("bus_off", 5)])
+def test_can_drive_fault_heartbeat_loss_corrupt_tpdos_and_bus_off_mid_task(tmp_path, fault, bound):
+    d = can_daemon(tmp_path)
+    try:
+        enable(d, task=True)
+        seq0 = d.status()["seq"]
+        first = inject(d, fault, joint=1, cycles=1000)
+        cycles = check_fault(d, first, "PLANT_FAULT", seq0)
+        assert cycles <= bound and d.status()["plant"]["fault_code"] == CAN_FAULT[fault]
+        report(f"can {fault}", cycles, "PLANT_FAULT")
+    finally:
+        d.close()

@@ -1,0 +1,260 @@
+"""Security: loopback by default, CURVE with an allow-list, the control lease, per-client rate limits,
+key generation (docs/RELIABILITY.md, docs/PROTOCOL.md section 8)."""
+
+import os
+import socket
+import stat
+import subprocess
+import sys
+import time
+
+import msgpack
+import pytest
+import zmq
+from rtd import PHYSICS, Daemon, free_port
+
+from hmi.client import Client, DaemonError, NoDaemonError
+from rt_core.daemon_config import ConfigError, DaemonConfig, SecurityConfig, check_exposure, parse_config
+from rt_core.protocol import NOT_CONTROLLER, ProtocolError
+from rt_core.security import LeaseManager, RateLimiter, SecurityError, generate_keys, load_server_keys
+
+
+class Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+# ------------------------------------------------------------------ units
+
+
+def test_lease_one_holder_renewal_expiry_release_and_key_binding():
+    clock = Clock()
+    lease = LeaseManager(1.0, clock)
+    lease.check(None, None)  # nobody holds it: every command is allowed
+    token = lease.acquire("therapist", None, None)["token"]
+    with pytest.raises(ProtocolError) as exc:
+        lease.check(None, None)
+    assert exc.value.code == NOT_CONTROLLER and "therapist" in exc.value.message
+    with pytest.raises(ProtocolError):
+        lease.acquire("intruder", "forged", None)
+    with pytest.raises(ProtocolError):
+        lease.release("forged", None)
+    lease.check(token, None)
+    assert lease.acquire("therapist", token, None)["token"] == token  # acquire again = renew
+    clock.t = 0.9
+    lease.touch(token, None)  # any request with the token renews
+    clock.t = 1.8
+    lease.check(token, None)
+    assert lease.view(token, None)["yours"] and not lease.view(None, None)["yours"]
+    clock.t = 2.95  # 1.05 s after the last renewal: gone
+    lease.check(None, None)
+    assert lease.snapshot()["holder"] is None and lease.expired == 1
+    keyed = lease.acquire("remote", None, "KEY-A")["token"]
+    with pytest.raises(ProtocolError):
+        lease.check(keyed, "KEY-B")  # a token is bound to the CURVE key that acquired it
+    assert lease.release(keyed, "KEY-A")["released"]
+    assert not lease.release(None, None)["released"]
+
+
+def test_rate_limiter_bursts_refills_and_keeps_clients_apart():
+    clock = Clock()
+    limiter = RateLimiter(10.0, 5, clock, max_buckets=3)
+    assert [limiter.allow("a") for _ in range(6)] == [True] * 5 + [False]
+    assert limiter.allow("b")  # another identity has its own bucket
+    clock.t = 0.25  # 2.5 tokens back
+    assert [limiter.allow("a") for _ in range(3)] == [True, True, False]
+    for k in ("c", "d", "e"):
+        limiter.allow(k)
+    assert len(limiter._buckets) == 3 and limiter.limited == 2
+
+
+def test_non_loopback_endpoints_need_curve_keys(tmp_path):
+    with pytest.raises(ConfigError, match="reachable from other hosts.*CURVE"):
+        check_exposure(DaemonConfig(command_endpoint="tcp://0.0.0.0:5555"), SecurityConfig())
+    with pytest.raises(ConfigError, match="telemetry_endpoint"):
+        parse_config({"daemon": {"telemetry_endpoint": "tcp://*:5556"}})
+    with pytest.raises(ConfigError, match="go together"):
+        parse_config({"security": {"server_secret_key": "k"}})
+    curve = SecurityConfig(server_secret_key="s", allowed_clients="d")
+    check_exposure(DaemonConfig(command_endpoint="tcp://0.0.0.0:5555"), curve)  # allowed with keys
+    check_exposure(DaemonConfig(command_endpoint="ipc:///tmp/x"), SecurityConfig())
+
+
+def test_key_files_are_checked(tmp_path):
+    public, secret = generate_keys(tmp_path, "server")
+    assert stat.S_IMODE(secret.stat().st_mode) == 0o600 and stat.S_IMODE(public.stat().st_mode) == 0o644
+    with pytest.raises(SecurityError, match="exists already"):
+        generate_keys(tmp_path, "server")
+    allowed = tmp_path / "allowed"
+    with pytest.raises(SecurityError, match="not a directory"):
+        load_server_keys(secret, allowed)
+    allowed.mkdir()
+    with pytest.raises(SecurityError, match="no client public key"):
+        load_server_keys(secret, allowed)
+    generate_keys(allowed, "client")
+    with pytest.raises(SecurityError, match="holds no secret"):
+        load_server_keys(public, allowed)
+    os.chmod(secret, 0o644)
+    with pytest.raises(SecurityError, match="readable by others"):
+        load_server_keys(secret, allowed)
+    os.chmod(secret, 0o600)
+    assert load_server_keys(secret, allowed).allowed_clients == str(allowed)
+
+
+def _rt(*args, timeout=60):
+    return subprocess.run([sys.executable, "-m", "itbot", "rt", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_daemon_refuses_a_non_loopback_endpoint_without_keys_and_binds_nothing():
+    port = free_port()
+    r = _rt("--command-endpoint", f"tcp://0.0.0.0:{port}")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "reachable from other hosts" in r.stderr and "itbot keys generate" in r.stderr
+    with socket.socket() as s:
+        s.bind(("0.0.0.0", port))  # nothing was bound
+
+
+def test_keys_generate_writes_server_client_and_allow_list(tmp_path):
+    run = [sys.executable, "-m", "itbot", "keys", "generate", "--dir", str(tmp_path / "k")]
+    r = subprocess.run(run, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    k = tmp_path / "k"
+    assert sorted(p.name for p in k.iterdir()) == ["allowed_clients", "client.key", "client.key_secret",
+                                                   "server.key", "server.key_secret"]
+    assert [p.name for p in (k / "allowed_clients").iterdir()] == ["client.key"]
+    assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in k.glob("*.key_secret"))
+    assert "server_secret_key" in r.stdout and "--client-key" in r.stdout
+    r = subprocess.run([*run, "--name", "alice"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and (k / "allowed_clients" / "alice.key").is_file()
+    r = subprocess.run(run, capture_output=True, text=True, timeout=60)  # never overwrites
+    assert r.returncode == 2 and "exists already" in r.stderr
+
+
+# ------------------------------------------------------------------ CURVE end to end
+
+
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory):
+    k = tmp_path_factory.mktemp("keys")
+    generate_keys(k, "server")
+    (k / "allowed").mkdir()
+    generate_keys(k, "client")
+    (k / "allowed" / "client.key").write_bytes((k / "client.key").read_bytes())
+    generate_keys(k, "stranger")  # a valid key pair, not in the allow-list
+    return k
+
+
+def _curve_opts(keys, name):
+    from hmi.client import curve_options
+
+    return curve_options(keys / "server.key", keys / f"{name}.key_secret")
+
+
+@pytest.mark.slow
+def test_curve_admits_only_allow_listed_clients(tmp_path, keys):
+    """CURVE forced on for a loopback endpoint: the allowed client gets commands and telemetry; an
+    unknown key and a plain client get no service at all (no reply, no telemetry)."""
+    config = PHYSICS + (f'[security]\nserver_secret_key = "{keys / "server.key_secret"}"\n'
+                        f'allowed_clients = "{keys / "allowed"}"\n')
+    d = Daemon(tmp_path, config=config, sockopts=_curve_opts(keys, "client"))
+    try:
+        d.wait_ready()
+        assert d.status()["curve"] is True
+        d.telemetry.wait_for(10)  # the allowed subscriber receives telemetry
+        with Client(d.cmd, 2.0, server_key=keys / "server.key", client_key=keys / "client.key_secret") as c:
+            c.acquire_lease()
+            assert c.enable()["mode"] == "ENABLED"
+            assert len(c.status()["lease"]["holder"]) > 0
+        for opts in (_curve_opts(keys, "stranger"), {}):
+            with Client(d.cmd, 1.0, sockopts=opts) as c, pytest.raises(NoDaemonError):
+                c.status()
+            sub = d.ctx.socket(zmq.SUB)
+            for opt, value in opts.items():
+                sub.setsockopt(opt, value)
+            sub.setsockopt(zmq.SUBSCRIBE, b"")
+            sub.connect(d.tel)
+            assert not sub.poll(1000)  # not one message
+            sub.close(0)
+        key_args = ["--server-key", str(keys / "server.key"), "--client-key", str(keys / "client.key_secret")]
+        r = subprocess.run([sys.executable, "-m", "itbot", "hmi", "status", "--endpoint", d.cmd, *key_args],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "mode" in r.stdout, r.stderr
+    finally:
+        d.close()
+
+
+# ------------------------------------------------------------------ lease and rate limits end to end
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    config = PHYSICS + "[security]\nlease_timeout = 0.5\nrate_limit = 100.0\nrate_burst = 50\n"
+    d = Daemon(tmp_path_factory.mktemp("lease"), config=config)
+    d.wait_ready()
+    yield d
+    d.terminate()
+
+
+@pytest.mark.slow
+def test_one_controller_at_a_time_and_the_estop_always_works(plain):
+    d = plain
+    hmi = [sys.executable, "-m", "itbot", "hmi", "--endpoint", d.cmd]
+    with Client(d.cmd, 2.0, name="therapist") as a, Client(d.cmd, 2.0, name="intruder") as b:
+        a.acquire_lease()
+        beat = a.heartbeat_thread(period=0.1)  # renews the lease beyond its 0.5 s timeout
+        try:
+            a.enable()
+            time.sleep(0.8)
+            for command in (b.disable, b.acquire_lease, b.release_lease, lambda: b.set_gains(kp=(10, 10))):
+                b.lease = "forged" if command == b.release_lease else None
+                with pytest.raises(DaemonError) as exc:
+                    command()
+                assert exc.value.code == NOT_CONTROLLER, command
+            b.lease = None
+            assert b.status()["lease"]["holder"] == "therapist"
+            assert b.get_config()["limits"]["lease_timeout_s"] == 0.5
+            r = subprocess.run([*hmi, "disable"], capture_output=True, text=True, timeout=60)
+            assert r.returncode == 1 and "NOT_CONTROLLER" in r.stderr and "therapist" in r.stderr
+            assert b.estop("from anyone")["mode"] == "ESTOP"  # never needs the lease
+            assert a.reset()["mode"] == "IDLE"
+        finally:
+            beat.stop()
+        assert b.status()["lease"]["holder"] == "therapist"  # stopping the heartbeat does not release it
+        time.sleep(0.7)  # no renewal for longer than lease_timeout: the lease is gone
+        assert b.status()["lease"]["holder"] is None
+        assert a.enable()["mode"] == "ENABLED"  # nobody holds a lease: anyone may command
+        b.acquire_lease()
+        with pytest.raises(DaemonError) as exc:
+            a.disable()
+        assert exc.value.code == NOT_CONTROLLER
+    assert d.status()["lease"]["holder"] is None  # close() gave it back
+    r = subprocess.run([*hmi, "status"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.slow
+def test_rate_limit_per_client_and_never_for_the_estop(plain):
+    d = plain
+    req = d.ctx.socket(zmq.REQ)
+    req.setsockopt(zmq.LINGER, 0)
+    req.connect(d.cmd)
+
+    def call(cmd, client="flood"):
+        req.send(msgpack.packb({"cmd": cmd, "client": client}))
+        assert req.poll(5000)
+        return msgpack.unpackb(req.recv())
+
+    codes = [call("status") for _ in range(200)]
+    limited = [r for r in codes if not r["ok"]]
+    assert len(limited) > 50 and all(r["error"]["code"] == "RATE_LIMITED" for r in limited)
+    assert all(call("estop")["ok"] for _ in range(100))  # the e-stop is never limited
+    assert call("status", client="someone-else")["ok"]  # buckets are per client
+    time.sleep(0.3)
+    assert call("status")["ok"]  # refilled at 100/s
+    req.close(0)
+    d.ok("reset")
+    assert d.status()["commands"]["by_code"]["RATE_LIMITED"] == len(limited)
