@@ -415,10 +415,16 @@ def test_fpga_process_frozen_faults_then_recovers_after_sigcont(tmp_path):
 # ------------------------------------------------------------------ CAN: virtual CiA 402 drives, virtual bus
 
 
-def can_daemon(tmp_path):
+def can_daemon(tmp_path, heartbeat_ms=1000):
+    """The daemon on the virtual CAN bus. Heartbeat timeouts default to 1 s here because this VM
+    stalls processes for up to ~0.2 s now and then, which a 150 ms CANopen heartbeat (rightly)
+    treats as a lost node; only the heartbeat-loss test keeps the shipped 150 ms."""
     config = FAULT_CONFIG.format(silence=SILENCE, safety="")
+    can_toml = tmp_path / "can.toml"
+    can_toml.write_text(f"drive_consumer_ms = {heartbeat_ms}\nheartbeat_timeout_ms = {heartbeat_ms}\n")
     d = Daemon(tmp_path, "--plant", "can", "--can-interface", "virtual", "--can-channel",
-               f"faults-{tmp_path.name}", "--virtual-drive", config=config)
+               f"faults-{tmp_path.name}", "--virtual-drive", "--plant-opt", f"config={can_toml}",
+               config=config)
     d.wait_ready()
     return d
 
@@ -454,7 +460,7 @@ CAN_FAULT = {"drive_fault": CAN_FAULT_EMCY, "heartbeat": CAN_FAULT_HEARTBEAT, "b
 @pytest.mark.parametrize("fault,bound", [("drive_fault", 5), ("heartbeat", 300), ("tpdo_corrupt", 5),
                                          ("bus_off", 5)])
 def test_can_drive_fault_heartbeat_loss_corrupt_tpdos_and_bus_off_mid_task(tmp_path, fault, bound):
-    d = can_daemon(tmp_path)
+    d = can_daemon(tmp_path, heartbeat_ms=150 if fault == "heartbeat" else 1000)
     try:
         enable(d, task=True)
         seq0 = d.status()["seq"]
