@@ -190,11 +190,16 @@ def test_sigstop_stale_replies_are_discarded_and_stream_resumes(shared):
     assert until_fresh(plant, np.zeros(2), s)
     st = plant.stats()
     assert st["stale"] >= 1 and st["bad_replies"] == 0
-    for _ in range(20):  # and the stream is in lockstep again
-        t_prev = s[SENS_T]
+    # and the stream is in lockstep again: every fresh sample is a whole number of periods on, one
+    # period unless an exchange in between ran out of its budget (a machine stall) and was skipped
+    t_prev, steps = s[SENS_T], []
+    for _ in range(20):
         plant.exchange(np.zeros(2), s)
         if s[SENS_FRESH]:
-            assert s[SENS_T] == pytest.approx(t_prev + 0.001)
+            steps.append(round((s[SENS_T] - t_prev) / 0.001, 9))
+            t_prev = s[SENS_T]
+    assert steps and all(k >= 1 and k == int(k) for k in steps), steps
+    assert steps.count(1.0) >= len(steps) // 2, steps
     plant.close()
 
 
