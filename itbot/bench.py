@@ -6,7 +6,8 @@ medians and tails (p50 / p99 / max), absolute figures and ratios. Sections:
 1. step    — the compiled FBC + DFK step vs the NumPy implementation of the same math;
 2. sim     — offline simulation speed, full fidelity (20 kHz FPGA substeps) and ideal, as real-time
              factors;
-3. loop    — the daemon's 1 kHz loop vs a naive time.sleep loop, with telemetry streaming;
+3. loop    — the daemon's 1 kHz loop vs a naive time.sleep loop, with telemetry streaming, and
+             cyclictest (rt-tests, if installed) beside them as the machine's floor;
 4. zmq     — command round trip and telemetry throughput against a running daemon;
 5. can     — CAN exchange cost on the virtual bus and bus load of the configured drives;
 6. startup — time to a daemon answering `status`, cold (empty compile cache) and warm.
@@ -176,8 +177,8 @@ def bench_startup(quick: bool) -> dict[str, Any]:
 
 
 def bench_loop(quick: bool, fifo_permitted: bool) -> dict[str, Any]:
-    """The daemon loop beside the naive loop (itbot.loop_benchmark), plain scheduling and, where
-    permitted, SCHED_FIFO priority 80 pinned to the last CPU."""
+    """The daemon loop beside the naive loop and cyclictest (itbot.loop_benchmark), plain scheduling
+    and, where permitted, SCHED_FIFO priority 80 pinned to the last CPU."""
     from itbot.loop_benchmark import run_loop_benchmark
 
     duration = 10.0 if quick else 60.0
@@ -236,7 +237,7 @@ def run_all(quick: bool, out_dir: Path | None, progress: Callable[[str], None]) 
     fifo = report["machine"]["sched_fifo"].startswith("permitted")
     sections = (("step", "compiled FBC + DFK step vs NumPy", lambda: bench_step(quick)),
                 ("sim", "simulation speed (full and ideal fidelity)", lambda: bench_sim(quick)),
-                ("loop", "1 kHz daemon loop vs naive time.sleep loop, telemetry streaming",
+                ("loop", "1 kHz daemon loop vs naive time.sleep loop and cyclictest, telemetry streaming",
                  lambda: bench_loop(quick, fifo)),
                 ("can", "CAN exchange on the virtual bus vs the in-process plant", lambda: bench_can(quick)),
                 ("startup", "start-up to a daemon answering status", lambda: bench_startup(quick)))
@@ -253,6 +254,8 @@ def run_all(quick: bool, out_dir: Path | None, progress: Callable[[str], None]) 
         "sim_rtf_ideal": report["sim"]["ideal"]["rtf_median"],
         "loop_p99_us": loop["daemon"]["lateness_p99_us"],
         "naive_p99_us": loop["naive"]["lateness_p99_us"],
+        "cyclictest_p99_us": loop["reference"]["lateness_p99_us"] if loop["reference"] else None,
+        "loop_target_attainable": loop["target_attainable"],
         "loop_missed": loop["daemon"]["missed"],
         "estop_cycles_max": max(loop["estop_cycles"]),
         "zmq_rtt_p50_us": 1e3 * loop["rtt"]["status"]["p50_ms"],
@@ -270,7 +273,8 @@ def run_all(quick: bool, out_dir: Path | None, progress: Callable[[str], None]) 
 
 
 def plot_lateness(path: Path, loop_runs: dict[str, Any]) -> Path:
-    """Lateness histograms, daemon vs naive loop, one panel per scheduling policy (log counts)."""
+    """Lateness histograms, daemon vs naive loop (and cyclictest, the machine's floor, where it ran),
+    one panel per scheduling policy (log counts)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -278,12 +282,16 @@ def plot_lateness(path: Path, loop_runs: dict[str, Any]) -> Path:
 
     fig, axes = plt.subplots(1, len(loop_runs), figsize=(6 * len(loop_runs), 4), squeeze=False)
     for ax, (policy, run) in zip(axes[0], loop_runs.items(), strict=True):
-        for name, color in (("daemon", "C0"), ("naive", "C3")):
-            h = np.asarray(run[name]["histogram_us"], dtype=float).reshape(-1, 2)
+        for name, label, color in (("daemon", "daemon", "C0"), ("naive", "naive", "C3"),
+                                   ("reference", "cyclictest", "C2")):
+            s = run.get(name)
+            if s is None:
+                continue
+            h = np.asarray(s["histogram_us"], dtype=float).reshape(-1, 2)
             edges = np.logspace(0, 5, 60)
             counts, _ = np.histogram(np.maximum(h[:, 0], 1.0), bins=edges, weights=h[:, 1])
-            ax.stairs(counts, edges, color=color, label=f"{name}: p99 {run[name]['lateness_p99_us']:.0f} us, "
-                      f"missed {run[name]['missed']}")
+            ax.stairs(counts, edges, color=color,
+                      label=f"{label}: p99 {s['lateness_p99_us']:.0f} us, missed {s['missed']}")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("wake-up lateness (us)")

@@ -1,4 +1,4 @@
-"""Timing of the real RT daemon loop beside a naive `time.sleep` loop, in one run (for `itbot bench`).
+"""Timing of the RT daemon loop beside a naive `time.sleep` loop and cyclictest, in one run (itbot bench).
 
 `run_loop_benchmark(duration_s)` starts `python -m itbot rt` on the virtual plant as a subprocess,
 subscribes to its telemetry for the whole run, and at the same time runs
@@ -7,6 +7,16 @@ see the same machine load. While they run it measures the command round trip (`s
 and a mailbox command), runs a `repetitive` task, and finally measures e-stop latency in cycles: the
 cycle at which the daemon received each `estop` against the first telemetry sample with zero torque
 in mode ESTOP. Lateness figures of both loops come from `rt_core.pacer.LoopStats`.
+
+When `cyclictest` (rt-tests: `apt-get install rt-tests` on Debian/Ubuntu) is on PATH, it runs as a
+third loop over the same window: a C loop with the same period and SCHED_FIFO priority as the
+daemon, on another CPU (`reference_cpu`: on the daemon's own CPU it slowed the daemon's command
+round trips fourfold, heartbeat p50 56 -> 230 us). Its lateness is the machine's floor (what the
+kernel and hypervisor give a loop that sleeps between cycles, as the daemon does), so the report
+tells "our code" from "the machine": the issue-3 target (daemon p99 <= 1/4 of the naive loop's) is
+only attainable where the reference's own p99 is below 1/4 of the naive p99. Without cyclictest, or
+where it cannot run (it needs SCHED_FIFO privileges even for `--policy=other`), the report says why
+and carries `"reference": null`.
 
 Safety limits that would end the run on a loaded machine (consecutive missed deadlines, plant
 silence) are relaxed for the benchmark, and the arm is mounted horizontally so that it stays in range
@@ -18,6 +28,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -25,6 +37,8 @@ import sys
 import tempfile
 import threading
 import time
+import tomllib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +54,9 @@ BENCH_CONFIG = ('[robot]\nmounting = "horizontal"\n'  # e-stopped (torque-free):
                 "[safety]\nmissed_deadlines = 100000\nsilence_cycles = 1000\n"
                 "[security]\nrate_limit = 1e6\nrate_burst = 1000000\n")  # round trips are timed back to back
 ESTOP_MODE = 5
+TARGET_RATIO = 0.25  # issue 3: the daemon's p99 lateness <= 1/4 of the naive loop's
+REFERENCE_RANGE_US = 200_000  # cyclictest -h: 1 us bins up to 200 ms, the naive loop's LoopStats range
+REFERENCE_HINT = "Debian/Ubuntu: apt-get install rt-tests"
 
 
 def _endpoint() -> str:
@@ -58,6 +75,137 @@ def _percentiles(values: list[float]) -> dict[str, float]:
         return v[min(len(v) - 1, max(0, math.ceil(p * len(v)) - 1))] * 1e3
 
     return {"n": len(v), "p50_ms": q(0.50), "p99_ms": q(0.99), "max_ms": v[-1] * 1e3}
+
+
+def realtime_options(daemon_args: Sequence[str], daemon_toml: str = "") -> tuple[int | None, int | None]:
+    """The daemon's SCHED_FIFO priority and CPU (`itbot rt --priority/--cpu` over the [daemon] config
+    section, as the daemon resolves them), so that the reference loop runs under the same conditions."""
+    section = tomllib.loads(BENCH_CONFIG + daemon_toml).get("daemon", {})
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--priority", type=int, default=section.get("priority"))
+    p.add_argument("--cpu", type=int, default=section.get("cpu"))
+    args, _ = p.parse_known_args(list(daemon_args))
+    return args.priority, args.cpu
+
+
+def reference_cpu(daemon_cpu: int | None) -> int | None:
+    """The CPU for cyclictest: none (unpinned) when the daemon is unpinned or this process may use a
+    single CPU, else the lowest allowed CPU other than the daemon's, so that the reference does not
+    compete with the daemon's own threads while they are measured."""
+    if daemon_cpu is None:
+        return None
+    others = sorted(os.sched_getaffinity(0) - {daemon_cpu})
+    return others[0] if others else None
+
+
+def cyclictest_argv(exe: str, duration_s: float, histfile: Path, priority: int | None,
+                    cpu: int | None) -> list[str]:
+    """One cyclictest thread at the daemon's period and priority (SCHED_OTHER when the daemon has
+    none), on `cpu` (None: unpinned), memory locked, 1 us histogram bins written to `histfile`.
+    --default-system keeps it from setting /dev/cpu_dma_latency, which would speed up the other two
+    loops' wake-ups."""
+    argv = [exe, "-m", "-q", "-t1", f"-i{round(PERIOD_S * 1e6)}", f"-D{max(1, round(duration_s))}",
+            f"-h{REFERENCE_RANGE_US}", f"--histfile={histfile}", "--default-system"]
+    argv += ["-p0", "--policy=other"] if priority is None else [f"-p{priority}"]
+    return argv + ([] if cpu is None else [f"-a{cpu}"])
+
+
+def parse_cyclictest_histogram(path: Path, period_us: float = PERIOD_S * 1e6) -> dict[str, Any]:
+    """A one-thread cyclictest --histfile as the same row as the daemon and the naive loop: cycles,
+    missed (late by more than one period, to the 1 us bin), p50 / p99 / p99.9 / max lateness (us).
+
+    Bin b holds wake-ups late by [b, b+1) us; the bins run to the -h range, and `# Histogram
+    Overflows` are beyond it. As in `rt_core.pacer.LoopStats`, a percentile is the upper edge of the
+    bin holding the ceil(q n)-th sample, never above the exact `# Max Latencies`, and a percentile
+    that lands among the overflows is that maximum (only it is known there)."""
+    bins: dict[int, int] = {}
+    overflow = max_us = None
+    for line in path.read_text().splitlines():
+        if line.startswith("# Histogram Overflows:"):
+            overflow = int(line.split(":", 1)[1].split()[0])
+        elif line.startswith("# Max Latencies:"):
+            max_us = float(line.split(":", 1)[1].split()[0])
+        elif line and not line.startswith("#"):
+            b, count = line.split()[:2]
+            bins[int(b)] = int(count)
+    if not bins or overflow is None or max_us is None:
+        raise ValueError(f"{path}: not a cyclictest histogram (bins, '# Histogram Overflows', "
+                         "'# Max Latencies')")
+    range_us = max(bins) + 1
+    if range_us <= period_us:
+        raise ValueError(f"{path}: histogram range {range_us} us must exceed the period to count misses")
+    hist = np.zeros(range_us + 1, dtype=np.int64)  # last: the overflows
+    for b, count in bins.items():
+        hist[b] = count
+    hist[-1] = overflow
+    n = int(hist.sum())
+    if n == 0:
+        raise ValueError(f"{path}: no cycles recorded")
+    cum = np.cumsum(hist)
+
+    def q(p: float) -> float:
+        i = int(np.searchsorted(cum, max(1, math.ceil(p * n))))
+        return max_us if i >= range_us else min(i + 1.0, max_us)
+
+    return {"cycles": n, "missed": int(hist[math.ceil(period_us):].sum()),
+            "lateness_p50_us": q(0.50), "lateness_p99_us": q(0.99), "lateness_p999_us": q(0.999),
+            "lateness_max_us": max_us, "lateness_overflow": overflow, "histogram_range_us": range_us,
+            "histogram_us": [[float(b), int(c)] for b, c in enumerate(hist) if c]}
+
+
+def start_reference(histfile: Path, duration_s: float, priority: int | None,
+                    cpu: int | None) -> tuple[subprocess.Popen[str] | None, list[str], str | None]:
+    """Start cyclictest if it is on PATH: (process, argv, None), else (None, [], the reason)."""
+    exe = shutil.which("cyclictest")
+    if exe is None:
+        return None, [], f"cyclictest not on PATH ({REFERENCE_HINT})"
+    argv = cyclictest_argv(exe, duration_s, histfile, priority, cpu)
+    try:
+        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True)
+    except OSError as exc:
+        return None, argv, f"cyclictest did not start: {exc}"
+    return proc, argv, None
+
+
+def finish_reference(proc: subprocess.Popen[str] | None, argv: list[str], note: str | None,
+                     histfile: Path, timeout_s: float) -> tuple[dict[str, Any] | None, str | None]:
+    """Wait for cyclictest and parse its histogram: (the reference row, None), or (None, why not).
+    Never raises: the reference is optional."""
+    if proc is None:
+        return None, note
+    try:
+        err = proc.communicate(timeout=timeout_s)[1]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        return None, f"cyclictest did not finish within {timeout_s:g} s"
+    if proc.returncode != 0:
+        why = " ".join(ln.strip() for ln in err.splitlines() if ln.strip() and not ln.startswith("WARN"))
+        return None, f"cyclictest failed (exit {proc.returncode}): {why or 'no message'}"
+    try:
+        return {"command": " ".join(argv), **parse_cyclictest_histogram(histfile)}, None
+    except (OSError, ValueError) as exc:
+        return None, f"cyclictest histogram unreadable: {exc}"
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else math.nan
+
+
+def compare_p99(daemon_p99: float, naive_p99: float, reference_p99: float | None) -> dict[str, Any]:
+    """The issue-3 target judged against the naive loop, and whether this machine allows it at all:
+    the reference's p99 is the floor, so above 1/4 of the naive p99 a loop that sleeps between cycles
+    cannot meet the target here."""
+    out: dict[str, Any] = {"p99_ratio": _ratio(daemon_p99, naive_p99), "target_ratio": TARGET_RATIO,
+                           "target_met": daemon_p99 <= TARGET_RATIO * naive_p99,
+                           "p99_ratio_to_reference": None, "naive_p99_ratio_to_reference": None,
+                           "target_attainable": None}
+    if reference_p99 is not None:
+        out.update(p99_ratio_to_reference=_ratio(daemon_p99, reference_p99),
+                   naive_p99_ratio_to_reference=_ratio(naive_p99, reference_p99),
+                   target_attainable=reference_p99 <= TARGET_RATIO * naive_p99)
+    return out
 
 
 class _Telemetry(threading.Thread):
@@ -162,14 +310,17 @@ def _estop_latencies(rows: list[tuple[int, int, float, float]], received: list[i
 def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, estop_trials: int = 10,
                        python: str = sys.executable, daemon_args: tuple[str, ...] = (), daemon_toml: str = "",
                        ready_timeout_s: float = 300.0) -> dict[str, Any]:
-    """Run the daemon loop and the naive loop side by side for `duration_s`; returns both loops'
-    lateness statistics, e-stop latencies (cycles) and command round trips (ms). `daemon_args` are
-    extra `itbot rt` arguments (e.g. --priority 80), `daemon_toml` extra config sections (e.g.
-    '[daemon]\nswitch_interval_s = 0.005')."""
+    """Run the daemon loop, the naive loop and (when installed) cyclictest side by side for
+    `duration_s`; returns the loops' lateness statistics, the p99 ratios and the issue-3 verdict,
+    e-stop latencies (cycles) and command round trips (ms). `daemon_args` are extra `itbot rt`
+    arguments (e.g. --priority 80; cyclictest gets the same priority, on another CPU), `daemon_toml` extra
+    config sections (e.g. '[daemon]\nswitch_interval_s = 0.005')."""
     if not (math.isfinite(duration_s) and duration_s >= 10.0):
         raise ValueError("duration_s must be at least 10 s (task, round trips and e-stop trials fit in it)")
+    priority, cpu = realtime_options(daemon_args, daemon_toml)
     cmd_ep, tel_ep = _endpoint(), _endpoint()
     with tempfile.TemporaryDirectory(prefix="itbot-bench-") as tmp:
+        histfile = Path(tmp) / "cyclictest.hist"
         config = Path(tmp) / "bench.toml"
         config.write_text(BENCH_CONFIG + daemon_toml)
         argv = [python, "-m", "itbot", "rt", "--quiet", "--plant", "virtual", "--config", str(config),
@@ -179,7 +330,9 @@ def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, es
         ctx = zmq.Context()
         telemetry = _Telemetry(ctx, tel_ep)
         c = _Commands(ctx, cmd_ep)
-        naive = None
+        naive = ref_proc = None
+        ref_argv: list[str] = []
+        ref_note: str | None = None
         try:
             telemetry.start()
             c.wait(_ready, ready_timeout_s)
@@ -187,6 +340,7 @@ def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, es
             naive = subprocess.Popen([python, "-c", "import json; from rt_core.pacer import run_naive_loop; "
                                       f"print(json.dumps(run_naive_loop({PERIOD_S}, {n})))"],
                                      stdout=subprocess.PIPE, text=True)
+            ref_proc, ref_argv, ref_note = start_reference(histfile, duration_s, priority, reference_cpu(cpu))
             t_start = time.monotonic()
             _enable(c)
             rtt = _measure_rtt(c, rtt_requests)
@@ -216,6 +370,7 @@ def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, es
             telemetry.stop.set()
             telemetry.join(2)
             naive_out = naive.communicate(timeout=duration_s * 3 + 30)[0] if naive is not None else ""
+            reference, ref_note = finish_reference(ref_proc, ref_argv, ref_note, histfile, duration_s + 30)
             c.sock.close(0)
             ctx.term()
     loop = final["loop"]
@@ -230,6 +385,8 @@ def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, es
                    "exit_code": daemon.returncode},
         "naive": {**{k: naive_stats[k] for k in keys}, "rate_hz": naive_stats["rate_hz"],
                   "drift_us": naive_stats["drift_us"], "histogram_us": naive_stats["histogram_us"]},
+        "reference": reference,
+        "reference_note": ref_note,
         "estop_cycles": _estop_latencies(telemetry.rows, received),
         "estop_cycles_reported": replied,
         "rtt": rtt,
@@ -244,19 +401,39 @@ def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, es
             result["daemon"][key] = float(np.percentile(late, q))
         edges, counts = np.unique(np.floor(late), return_counts=True)
         result["daemon"]["histogram_us"] = [[float(e), int(c)] for e, c in zip(edges, counts, strict=True)]
-    result["p99_ratio"] = result["daemon"]["lateness_p99_us"] / result["naive"]["lateness_p99_us"]
+    result.update(compare_p99(result["daemon"]["lateness_p99_us"], result["naive"]["lateness_p99_us"],
+                              None if reference is None else reference["lateness_p99_us"]))
     return result
 
 
 def format_report(r: dict[str, Any]) -> str:
     """The benchmark as a short text table."""
-    d, nv = r["daemon"], r["naive"]
+    d, nv, ref = r["daemon"], r["naive"], r["reference"]
     lines = [f"loop timing over {r['duration_s']:g} s (1 kHz; lateness of each wake-up, us)",
-             f"{'':<8}{'cycles':>8}{'missed':>8}{'p50':>9}{'p99':>9}{'p99.9':>10}{'max':>10}"]
-    for name, s in (("daemon", d), ("naive", nv)):
-        lines.append(f"{name:<8}{s['cycles']:>8}{s['missed']:>8}{s['lateness_p50_us']:>9.0f}"
+             f"{'':<11}{'cycles':>8}{'missed':>8}{'p50':>9}{'p99':>9}{'p99.9':>10}{'max':>10}"]
+    rows = (("daemon", d), ("naive", nv)) + ((("cyclictest", ref),) if ref is not None else ())
+    for name, s in rows:
+        lines.append(f"{name:<11}{s['cycles']:>8}{s['missed']:>8}{s['lateness_p50_us']:>9.0f}"
                      f"{s['lateness_p99_us']:>9.0f}{s['lateness_p999_us']:>10.0f}{s['lateness_max_us']:>10.0f}")
+    if ref is None:
+        lines.append(f"cyclictest (the machine's floor): not run: {r['reference_note']}")
+    elif ref["lateness_overflow"]:
+        lines.append(f"cyclictest wake-ups beyond its {ref['histogram_range_us'] / 1e3:g} ms histogram: "
+                     f"{ref['lateness_overflow']} (counted as missed; the max is exact)")
     lines.append(f"daemon p99 / naive p99 = {r['p99_ratio']:.3f}; naive rate {nv['rate_hz']:.0f} Hz")
+    quarter = r["target_ratio"] * nv["lateness_p99_us"]
+    lines.append(f"target daemon p99 <= {r['target_ratio']:g} x naive p99 ({quarter:.0f} us): "
+                 + ("met" if r["target_met"] else "not met"))
+    if ref is not None:
+        lines.append(f"daemon p99 / cyclictest p99 = {r['p99_ratio_to_reference']:.2f} (how close to the "
+                     f"machine's floor our loop is); naive p99 / cyclictest p99 = "
+                     f"{r['naive_p99_ratio_to_reference']:.2f}")
+        floor = ref["lateness_p99_us"]
+        if r["target_attainable"]:
+            lines.append(f"target attainable here: cyclictest p99 {floor:.0f} us <= {quarter:.0f} us")
+        else:
+            lines.append("target not attainable here: the C reference itself misses it "
+                         f"(cyclictest p99 {floor:.0f} us > {quarter:.0f} us)")
     lines.append(f"e-stop -> zero torque (cycles): {r['estop_cycles']} (max {max(r['estop_cycles'])})")
     for name, s in r["rtt"].items():
         lines.append(f"round trip {name:<9} p50 {s['p50_ms']:.3f} ms  p99 {s['p99_ms']:.3f} ms  "
