@@ -55,11 +55,13 @@ from rt_core.plant import (
     SENS_FAULT,
     SENS_FRESH,
     SENS_FX,
+    SENS_IMEAN1,
     SENS_Q1,
     SENS_STATUS1,
     SENS_T,
     SENS_TRUE_DQ1,
     SENS_TRUE_Q1,
+    SENS_VOLT1,
     STATUS_OPERATION_ENABLED,
     Plant,
     PlantError,
@@ -262,10 +264,13 @@ class FpgaProcessPlant(Plant):
                 sensors[SENS_FAULT] = FAULT_REJECTED
                 return True
             counts, cur, force, q, dq = r["counts"], r["i"], r["f"], r["q"], r["dq"]
+            volt, i_mean = r["v"], r["i_mean"]
             for k in (0, 1):
                 sensors[SENS_COUNT1 + k] = counts[k]
                 sensors[SENS_Q1 + k] = (counts[k] + 0.5) * self._rpc[k]
                 sensors[SENS_EFFORT1 + k] = cur[k]
+                sensors[SENS_VOLT1 + k] = volt[k]
+                sensors[SENS_IMEAN1 + k] = i_mean[k]
                 sensors[SENS_FX + k] = force[k]
                 sensors[SENS_STATUS1 + k] = STATUS_OPERATION_ENABLED
                 sensors[SENS_TRUE_Q1 + k] = q[k]

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from drivers import Option, check_choice, check_params, check_vec2
-from fpga_sim.drive import M_COUNT1, M_DQ1, M_FX, M_I1, M_Q1, M_T
+from fpga_sim.drive import M_COUNT1, M_DQ1, M_FX, M_I1, M_IMEAN1, M_Q1, M_T, M_VMEAN1
 from fpga_sim.process import INTERACTIONS, MAX_CURRENT_REQUEST, Emulation
 from rt_core.actuation import pack_actuation, torque_to_current_k
 from rt_core.params import DEFAULT_PARAMS, ItbotParams
@@ -29,11 +29,13 @@ from rt_core.plant import (
     SENS_FAULT,
     SENS_FRESH,
     SENS_FX,
+    SENS_IMEAN1,
     SENS_Q1,
     SENS_STATUS1,
     SENS_T,
     SENS_TRUE_DQ1,
     SENS_TRUE_Q1,
+    SENS_VOLT1,
     STATUS_FAULT,
     STATUS_OPERATION_ENABLED,
     STATUS_SWITCH_ON_DISABLED,
@@ -177,6 +179,8 @@ class VirtualPlant(Plant):
             sensors[SENS_COUNT1 + k] = count
             sensors[SENS_Q1 + k] = q
             sensors[SENS_EFFORT1 + k] = m[M_I1 + k]
+            sensors[SENS_VOLT1 + k] = m[M_VMEAN1 + k]
+            sensors[SENS_IMEAN1 + k] = m[M_IMEAN1 + k]
             sensors[SENS_FX + k] = m[M_FX + k]
             sensors[SENS_STATUS1 + k] = status
             sensors[SENS_TRUE_Q1 + k] = m[M_Q1 + k]

@@ -98,7 +98,11 @@ M_Q2 = 15
 M_DQ1 = 16  # true joint velocities (rad/s): logging and metrics only
 M_DQ2 = 17
 M_T = 18  # virtual time at the end of the period (s)
-M_SIZE = 19
+M_VMEAN1 = 19  # mean applied voltage over the period (V): what the PWM duty accumulator of an FPGA holds
+M_VMEAN2 = 20
+M_IMEAN1 = 21  # mean motor current over the period (A, exact: the sum of the substeps' exact means)
+M_IMEAN2 = 22
+M_SIZE = 23
 
 
 def _pi_gains(resistance: float, inductance: float, bandwidth: float, h: float) -> tuple[float, float]:

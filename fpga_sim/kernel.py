@@ -39,11 +39,13 @@ from fpga_sim.drive import (
     M_FX,
     M_FY,
     M_I1,
+    M_IMEAN1,
     M_ISAT1,
     M_Q1,
     M_SIZE,
     M_T,
     M_V1,
+    M_VMEAN1,
     M_VSAT1,
     X_DQ1,
     X_DQ2,
@@ -99,8 +101,8 @@ def _amplifier_k(D: np.ndarray, X: np.ndarray, k: int, i_ref: float, i_noise: fl
 @njit
 def sense(D: np.ndarray, X: np.ndarray, meas: np.ndarray) -> None:
     """Write the measurement of the present state without advancing: hall counts, currents,
-    fold-back flags, true state and time; no voltage, saturation or handle force (zeros). Gives the
-    RT side a valid first sample before the first period."""
+    fold-back flags, true state and time; no voltages, mean currents, saturation or handle force
+    (zeros). Gives the RT side a valid first sample before the first period."""
     if meas.shape[0] != M_SIZE:
         raise ValueError("meas must be (M_SIZE,)")
     noise = D[D_NOISE]
@@ -110,6 +112,8 @@ def sense(D: np.ndarray, X: np.ndarray, meas: np.ndarray) -> None:
         meas[M_I1 + k] = i + noise * np.random.standard_normal() if noise > 0.0 else i
         meas[M_FOLD1 + k] = X[X_I2T1 + k] >= D[D_I2T1 + k]
         meas[M_V1 + k] = 0.0
+        meas[M_VMEAN1 + k] = 0.0
+        meas[M_IMEAN1 + k] = 0.0
         meas[M_VSAT1 + k] = 0.0
         meas[M_ISAT1 + k] = 0.0
         meas[M_Q1 + k] = X[X_Q1 + k]
@@ -134,8 +138,8 @@ def _rotate_k(s: float, c: float, d: float) -> tuple[float, float]:
 def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, tau_dist: np.ndarray,
                 f_ext: np.ndarray, meas: np.ndarray) -> None:
     """Advance the full emulation one RT period: per substep current loop, electrics, gearbox,
-    friction and rigid body (semi-implicit Euler); then `sense` plus the period's voltages,
-    saturation flags and handle force."""
+    friction and rigid body (semi-implicit Euler); then `sense` plus the period's voltages (last and
+    mean), mean currents, saturation flags and handle force."""
     nsub = int(D[D_NSUB])
     if tau_dist.shape[0] != nsub or tau_dist.shape[1] != 2 or meas.shape[0] != M_SIZE:
         raise ValueError("tau_dist must be (substeps, 2) and meas (M_SIZE,)")
@@ -170,6 +174,7 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     # sin/cos of the angles: exact once per period, then rotated by each substep's increment
     sn1, cs1, sn2, cs2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)
     v1 = v2 = 0.0
+    vsum1 = vsum2 = isum1 = isum2 = 0.0
     vsat1 = vsat2 = isat1 = isat2 = False
     for n in range(nsub):
         # Drawn here, not inside _amplifier_k: an RNG call there keeps it from inlining (3x slower).
@@ -177,6 +182,10 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
         z2 = noise * np.random.standard_normal() if noise > 0.0 else 0.0
         im1, v1, c1, s1 = _amplifier_k(D, X, 0, ir1, z1, kp1, kih1, kbc1, emf1 * dq1, vbus, h)
         im2, v2, c2, s2 = _amplifier_k(D, X, 1, ir2, z2, kp2, kih2, kbc2, emf2 * dq2, vbus, h)
+        vsum1 += v1
+        vsum2 += v2
+        isum1 += im1
+        isum2 += im2
         isat1 |= c1
         isat2 |= c2
         vsat1 |= s1
@@ -208,6 +217,10 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     meas[M_ISAT1 + 1] = isat2
     meas[M_FX] = fx
     meas[M_FY] = fy
+    meas[M_VMEAN1] = vsum1 / nsub
+    meas[M_VMEAN1 + 1] = vsum2 / nsub
+    meas[M_IMEAN1] = isum1 / nsub
+    meas[M_IMEAN1 + 1] = isum2 / nsub
 
 
 @njit

@@ -9,7 +9,7 @@ Wire format (msgpack maps with string keys, one frame; details in docs/PLANTS.md
     step    {"seq": u64, "i_ref": [a1, a2]}  (+ optional "tau_dist": [n_m1, n_m2], held over the period)
     reset   {"seq": u64, "cmd": "reset", "q0": [q1, q2]}  (+ optional "dq0")
     status  {"seq": u64, "cmd": "status"}
-    reply   {"seq", "ok": true, "t", "counts", "i", "f", "q", "dq"}  (+ status/reset: "info")
+    reply   {"seq", "ok": true, "t", "counts", "i", "v", "i_mean", "f", "q", "dq"}  (+ status/reset: "info")
     error   {"seq": u64 | None, "ok": false, "error": "..."}  -- state unchanged
 
 The state belongs to the process, not to a client: an RT process that restarts simply reconnects and
@@ -37,8 +37,10 @@ from fpga_sim.drive import (
     M_DQ1,
     M_FX,
     M_I1,
+    M_IMEAN1,
     M_Q1,
     M_T,
+    M_VMEAN1,
     X_DQ1,
     X_DT,
     X_NSTEP,
@@ -116,7 +118,9 @@ class Emulation:
         """The current measurement as the wire reply's fields (plain Python numbers)."""
         m = self.meas
         return {"t": float(m[M_T]), "counts": [int(m[M_COUNT1]), int(m[M_COUNT1 + 1])],
-                "i": [float(m[M_I1]), float(m[M_I1 + 1])], "f": [float(m[M_FX]), float(m[M_FX + 1])],
+                "i": [float(m[M_I1]), float(m[M_I1 + 1])], "v": [float(m[M_VMEAN1]), float(m[M_VMEAN1 + 1])],
+                "i_mean": [float(m[M_IMEAN1]), float(m[M_IMEAN1 + 1])],
+                "f": [float(m[M_FX]), float(m[M_FX + 1])],
                 "q": [float(m[M_Q1]), float(m[M_Q1 + 1])], "dq": [float(m[M_DQ1]), float(m[M_DQ1 + 1])]}
 
     def info(self) -> dict[str, Any]:

@@ -12,7 +12,7 @@ code NOT_CONTROLLER; `estop()` always works. CURVE: pass `server_key` (the daemo
 and `client_key` (this client's secret key file, in the daemon's allow-list).
 
 Sockets are not thread-safe: use one `Client` per thread (`Heartbeat` opens its own). Imports only
-pyzmq and `rt_core.protocol`, never numba.
+pyzmq, `rt_core.protocol` and `rt_core.worker` (standard library), never numba.
 
     from hmi.client import Client
 
@@ -48,6 +48,7 @@ from rt_core.protocol import (
     decode_reply,
     encode_request,
 )
+from rt_core.worker import WorkerThread
 
 NO_REPLY = "NO_REPLY"  # client side: no reply within the timeout (no daemon, or it is stuck)
 DEFAULT_TIMEOUT = 2.0  # s; a loopback round trip takes about 0.1 ms, the daemon bounds its own waits
@@ -330,36 +331,26 @@ class Heartbeat:
         self.beats = 0
         self.failures = 0
         self.last_error: DaemonError | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._worker = WorkerThread(self._run, "itbot-hmi-heartbeat", "heartbeat")
 
     def start(self) -> None:
-        if self._thread is not None:
-            raise RuntimeError("heartbeat already started")
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="itbot-hmi-heartbeat", daemon=True)
-        self._thread.start()
+        self._worker.start()
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop the thread and wait for it (at most one request timeout plus `timeout`)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(self.timeout + timeout)
-            if self._thread.is_alive():
-                raise RuntimeError("heartbeat thread did not stop")
-            self._thread = None
+        self._worker.stop(self.timeout + timeout)
 
     @property
     def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        return self._worker.running
 
     def _run(self) -> None:
         with Client(self.endpoint, self.timeout, name=f"hmi-heartbeat-{os.getpid()}",
                     context=self._context, sockopts=self._sockopts) as client:
             try:
-                while not self._stop.is_set():
+                while not self._worker.stopping.is_set():
                     self._beat(client, "arm" if self.deadman else None)
-                    self._stop.wait(self.period)
+                    self._worker.stopping.wait(self.period)
                 if self.deadman and self.beats:
                     self._beat(client, "disarm")
             finally:
@@ -379,7 +370,7 @@ class Heartbeat:
                 self.on_error(exc)
 
     def __enter__(self) -> Heartbeat:
-        if self._thread is None:
+        if not self._worker.started:
             self.start()
         return self
 

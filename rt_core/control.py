@@ -28,7 +28,7 @@ from rt_core import dfk
 from rt_core.actuation import A_SIZE, A_TAUMAX1, pack_actuation, torque_to_current_k
 from rt_core.dfk import K_DFK_SIZE, S_DFK_SIZE, S_X, measurement_update_k, time_update_k
 from rt_core.jit import njit
-from rt_core.model import P_SIZE, bias_k, mass_k, pack_model
+from rt_core.model import P_SIZE, bias_k, mass_k, pack_model, solve_mass_k
 from rt_core.params import DEFAULT_PARAMS, ItbotParams
 
 KINDS = ("fbc", "fbc_dfk")
@@ -280,11 +280,7 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     if not torque_on:
         sat1 = sat2 = 0.0
     # the flat input the plant really receives (equals vt when nothing saturated)
-    r1 = tau1 - b1
-    r2 = tau2 - b2
-    inv_det = 1.0 / (m11 * m22 - m12 * m12)
-    va1 = (m22 * r1 - m12 * r2) * inv_det
-    va2 = (m11 * r2 - m12 * r1) * inv_det
+    va1, va2 = solve_mass_k(m11, m12, m22, tau1 - b1, tau2 - b2)
 
     out[O_TAU] = tau1
     out[O_TAU + 1] = tau2

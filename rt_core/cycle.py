@@ -53,9 +53,11 @@ from rt_core.plant import (
     SENS_FAULT,
     SENS_FRESH,
     SENS_FX,
+    SENS_IMEAN1,
     SENS_Q1,
     SENS_STATUS1,
     SENS_TRUE_Q1,
+    SENS_VOLT1,
     STATUS_FAULT,
     new_sensors,
 )
@@ -71,11 +73,19 @@ from rt_core.safety import (
     F_PLANT_SILENT,
     F_SATURATION,
     F_SENSOR_INVALID,
+    F_SENSOR_STUCK,
+    F_SPEED_MISMATCH,
     F_VELOCITY,
     L_ALIVE_N,
     L_DECEL,
     L_DQMAX,
     L_DT,
+    L_EMF_IND,
+    L_EMF_K,
+    L_EMF_R,
+    L_EMF_RUNC,
+    L_EMF_TOL,
+    L_EMF_TRAVEL,
     L_FOLLOW,
     L_HB_TIMEOUT,
     L_HOLD_SPEED,
@@ -90,6 +100,7 @@ from rt_core.safety import (
     L_SILENT_N,
     L_START_TOL,
     L_STOP_MIN,
+    L_STUCK,
     SafetyConfig,
     pack_limits,
 )
@@ -171,7 +182,13 @@ D_REF = 63  # 6: reference of the last cycle [q1, dq1, ddq1, q2, dq2, ddq2] (con
 D_Z = 69  # 2: measurement fed to the filter in the last cycle (rad)
 D_DQM = 71  # 2: always NaN: control_step's dq_meas (only hall counts are measured)
 D_TRIP = 73  # scratch of the checks: first code, joint, value, limit, bitmask of this cycle
-D_SIZE = 78
+D_STILL_Q = 78  # 2: last measured angle per joint that differed from the one before (rad)
+D_STILL_TRAVEL = 80  # 2: reference travel since that reading changed, while torque is on (rad)
+D_EMF_IPREV = 82  # 2: motor current at the end of the previous period (A), for L di/dt
+D_EMF_PREV = 84  # 1 if the previous cycle delivered a fresh current sample (D_EMF_IPREV is its end value)
+D_EMF_POS = 85  # 2: CUSUM of (back-EMF speed - estimate - tolerance) dt, clipped at 0 (rad)
+D_EMF_NEG = 87  # 2: the same for the other sign
+D_SIZE = 89
 
 # mailbox commands, acknowledgements and rejection reasons
 CMD_ENABLE, CMD_DISABLE, CMD_START, CMD_STOP, CMD_RESET, CMD_SET_GAINS, CMD_SET_CONTROLLER = range(1, 8)
@@ -379,6 +396,60 @@ def _reference(D: np.ndarray, L: np.ndarray, S: np.ndarray, ref: np.ndarray, mod
 
 
 @njit
+def _stuck_travel(sens: np.ndarray, D: np.ndarray, L: np.ndarray, valid: bool, torque_on: bool) -> None:
+    """How far each joint's reference travelled since its reading last changed. A hall reading
+    changes at every count edge, so a tracking arm changes it within a few counts of reference
+    travel; a frozen sensor never does, and the filter would explain the missing motion as a growing
+    disturbance (innovation small) while the real arm runs away. Only fresh valid samples count
+    (silence has its own check); the travel restarts whenever the torque is off."""
+    for j in range(2):
+        z = sens[SENS_Q1 + j]
+        if not torque_on:
+            D[D_STILL_TRAVEL + j] = 0.0
+        elif valid and z == D[D_STILL_Q + j]:
+            D[D_STILL_TRAVEL + j] += abs(D[D_REF + 3 * j + 1]) * L[L_DT]
+        elif valid:
+            D[D_STILL_TRAVEL + j] = 0.0
+        if valid:
+            D[D_STILL_Q + j] = z
+
+
+@njit
+def _emf_mismatch(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, valid: bool,
+                  torque_on: bool) -> None:
+    """Accumulate how far the motor's back-EMF says the joint moved beyond what the estimate says.
+
+    Over one period of held voltage the R-L electrics integrate exactly to
+    ke N DIR mean(dq) = mean(v) - R mean(i) - L (i_end - i_start) / T, so a plant that reports the
+    period's mean voltage and current gives the joint speed without the position counts: a frozen
+    or slipping count stream shows as a speed difference while the arm moves, even when the reference
+    stands still (where SENSOR_STUCK has nothing to compare with). A two-sided CUSUM of the difference
+    beyond a tolerance, which grows with the current by the resistance's uncertainty (a hot winding),
+    turns it into a distance: the filter's lag under a patient's bursts is oscillatory and cancels,
+    a drift adds up. Off (sums at zero) when the plant reports no voltage, measures torque instead of
+    current, or the torque is off."""
+    fresh_current = (valid and sens[SENS_EFFORT_KIND] == EFFORT_CURRENT and math.isfinite(sens[SENS_EFFORT1])
+                     and math.isfinite(sens[SENS_EFFORT1 + 1]))
+    for j in range(2):
+        v = sens[SENS_VOLT1 + j]
+        im = sens[SENS_IMEAN1 + j]
+        i_end = sens[SENS_EFFORT1 + j]
+        usable = (torque_on and fresh_current and D[D_EMF_PREV] != 0.0 and math.isfinite(v)
+                  and math.isfinite(im))
+        if usable:
+            r = L[L_EMF_R + j]
+            speed = (v - r * im - L[L_EMF_IND + j] * (i_end - D[D_EMF_IPREV + j]) / L[L_DT]) / L[L_EMF_K + j]
+            diff = speed - out[O_DQHAT + j]
+            tol = L[L_EMF_TOL] + L[L_EMF_RUNC] * r * abs(im) / abs(L[L_EMF_K + j])
+            D[D_EMF_POS + j] = max(0.0, D[D_EMF_POS + j] + (diff - tol) * L[L_DT])
+            D[D_EMF_NEG + j] = max(0.0, D[D_EMF_NEG + j] + (-diff - tol) * L[L_DT])
+        elif not torque_on:
+            D[D_EMF_POS + j] = D[D_EMF_NEG + j] = 0.0
+        D[D_EMF_IPREV + j] = i_end
+    D[D_EMF_PREV] = 1.0 if fresh_current else 0.0
+
+
+@njit
 def _checks(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, valid: bool, torque_on: bool,
             t: float, late_ns: int) -> None:
     """Every safety check of this cycle, root causes first (see rt_core.safety)."""
@@ -413,11 +484,21 @@ def _checks(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, val
         D[D_MISS_RUN] += 1.0
     else:
         D[D_MISS_RUN] = 0.0
+    _stuck_travel(sens, D, L, valid, torque_on)
+    _emf_mismatch(sens, D, L, out, valid, torque_on)
     if not torque_on:
         D[D_SAT_RUN] = D[D_SAT_RUN + 1] = 0.0
         return
     if D[D_MISS_RUN] >= L[L_MISS_N]:
         _trip(D, F_DEADLINE, 0, D[D_MISS_RUN], L[L_MISS_N])
+    for j in range(2):
+        if D[D_STILL_TRAVEL + j] >= L[L_STUCK]:
+            _trip(D, F_SENSOR_STUCK, j + 1, D[D_STILL_TRAVEL + j], L[L_STUCK])
+    for j in range(2):
+        if D[D_EMF_POS + j] >= L[L_EMF_TRAVEL]:
+            _trip(D, F_SPEED_MISMATCH, j + 1, D[D_EMF_POS + j], L[L_EMF_TRAVEL])
+        elif D[D_EMF_NEG + j] >= L[L_EMF_TRAVEL]:
+            _trip(D, F_SPEED_MISMATCH, j + 1, -D[D_EMF_NEG + j], L[L_EMF_TRAVEL])
     if D[D_LIFTED] == 0.0:
         for j in range(2):
             q = out[O_QHAT + j]

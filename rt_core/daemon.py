@@ -15,7 +15,10 @@ Threads:
 Access (`rt_core.security`): the server applies the per-client rate limit and the control lease
 before `handle`; with CURVE keys a ZAP authenticator admits only allow-listed client keys.
 `inject_fault` (a test facility, refused unless `[daemon] allow_fault_injection`) is applied by the
-RT thread between two cycles, so the cycle it takes effect in is exact.
+RT thread between two cycles, so the cycle it takes effect in is exact. `reset` in FAULT or ESTOP
+first has the plant recover a fault it latched itself (`Plant.request_recovery`): the RT thread
+starts the recovery between two cycles and follows it cycle by cycle while the command thread
+waits, bounded, for the outcome; only then does the cycle check the reset as usual.
 
 The plant is handed in (dependency inversion): the daemon never chooses a backend. docs/DAEMON.md
 describes running it; docs/STATE_MACHINE.md the states, faults and reset rules.
@@ -69,6 +72,7 @@ from rt_core.cycle import (
     D_FAULT_SEQ,
     D_FAULT_VALUE,
     D_FAULTS_TOTAL,
+    D_FRESH_N,
     D_HB_ARMED,
     D_HB_DEADLINE,
     D_MODE,
@@ -93,13 +97,14 @@ from rt_core.daemon_config import DaemonConfig, SecurityConfig
 from rt_core.jit import compile_notice
 from rt_core.pacer import LoopStats, Pacer, configure_realtime, freeze_gc, thaw_gc
 from rt_core.params import ItbotParams
-from rt_core.plant import Plant, PlantError
+from rt_core.plant import RECOVERY_DONE, RECOVERY_FAILED, RECOVERY_RUNNING, Plant, PlantError, Recovery
 from rt_core.protocol import (
     BAD_ARGS,
     BUSY,
     INVALID_STATE,
     MAX_REQUEST_BYTES,
     MODE_ESTOP,
+    MODE_FAULT,
     MODE_NAMES,
     PROTOCOL_VERSION,
     REJECTED,
@@ -110,6 +115,7 @@ from rt_core.safety import (
     F_COUNT,
     FAULT_MEANINGS,
     FAULT_NAMES,
+    L_ALIVE_N,
     L_HB_TIMEOUT,
     L_SETTLE_N,
     SafetyConfig,
@@ -138,6 +144,17 @@ class _Injection:
         self.done = threading.Event()
         self.seq = -1
         self.error: str | None = None
+
+
+class _PlantRecovery:
+    """A reset's request that the plant recover a fault it latched: the RT thread starts it between
+    two cycles (`started`), then follows it after every cycle until it is final (`done`); `progress`
+    is the plant's latest report, an immutable Recovery the command thread may read."""
+
+    def __init__(self) -> None:
+        self.started = threading.Event()
+        self.done = threading.Event()
+        self.progress = Recovery(RECOVERY_RUNNING)
 
 
 def _plain_options(options: dict[str, Any]) -> dict[str, Any]:
@@ -173,6 +190,7 @@ class RtDaemon:
         self.lease = LeaseManager(self.security.lease_timeout)
         self._authenticator: Any = None
         self._injection: _Injection | None = None  # taken by the RT thread between two cycles
+        self._recovery: _PlantRecovery | None = None  # followed by the RT thread until final
         self._stall_ns = 0
         self._stall_left = 0
         dt = params.timing.rt_dt
@@ -367,6 +385,8 @@ class RtDaemon:
                 event.set()
             if self._injection is not None or self._stall_left:
                 self._injected(int(D[D_SEQ]))
+            if self._recovery is not None:
+                self._follow_recovery(self._recovery)
             if end_ns is not None and t0 >= end_ns:
                 break
             t3 = clock()
@@ -387,6 +407,18 @@ class RtDaemon:
         if self._stall_left:
             self._stall_left -= 1
             time.sleep(self._stall_ns * 1e-9)
+
+    def _follow_recovery(self, job: _PlantRecovery) -> None:
+        """Start the plant's recovery (first call) or read its progress (after each cycle), between
+        two exchanges as the plant requires; release the slot once the outcome is known."""
+        if job.started.is_set():
+            job.progress = self.plant.recovery()
+        else:
+            job.progress = self.plant.request_recovery()
+            job.started.set()
+        if job.progress.final:
+            self._recovery = None
+            job.done.set()
 
     # ---------------------------------------------------------------- status and configuration
 
@@ -589,10 +621,41 @@ class RtDaemon:
                 "latency_cycles": latched - received}
 
     def _reset(self, request: Request) -> dict[str, Any]:
-        cleared = self.fault_text(self.buffers.D.copy()) or ("ESTOP" if self._mode() == MODE_ESTOP else "")
+        mode = self._mode()
+        cleared = self.fault_text(self.buffers.D.copy()) or ("ESTOP" if mode == MODE_ESTOP else "")
+        recovered = self._recover_plant() if mode in (MODE_FAULT, MODE_ESTOP) else None
         ack = self._submit("reset", CMD_RESET)
         self._estop_reason = None
-        return self._result(ack, cleared=cleared)
+        return self._result(ack, cleared=cleared, recovered=recovered)
+
+    def _recover_plant(self) -> str | None:
+        """Before the cycle checks a reset: have the plant recover a fault it latched (a CAN drive
+        fault, a lost heartbeat) if its cause is gone. Returns what was recovered (None: the plant
+        had nothing latched); REJECTED while the fault stays or the recovery is still running when
+        the wait ends (it goes on; a later reset waits for the same one). The wait is bounded by
+        twice the plant's own bound in cycles plus ack_timeout_s; torque is zero throughout (the
+        mode stays FAULT / ESTOP), so an e-stop queued behind it changes nothing meanwhile."""
+        if not self._running:
+            raise CommandRejected(BUSY, "the RT loop is not running (starting up or shutting down)")
+        job = self._recovery
+        if job is None:
+            job = self._recovery = _PlantRecovery()
+        ack_s = self.config.ack_timeout_s
+        if not job.started.wait(ack_s):
+            raise CommandRejected(REJECTED, "'reset' refused: the RT loop has not started the plant's "
+                                  f"recovery within {ack_s * 1e3:.0f} ms; retry")
+        if not job.done.wait(ack_s + 2.0 * job.progress.max_cycles * self.params.timing.rt_dt):
+            p = job.progress
+            raise CommandRejected(REJECTED, f"'reset' refused: recovery in progress ({p.message}, cycle "
+                                  f"{p.cycles} of at most {p.max_cycles}); retry")
+        outcome = job.progress
+        if outcome.state == RECOVERY_FAILED:
+            raise CommandRejected(REJECTED, f"'reset' refused: the cause persists: {outcome.message}")
+        if outcome.state != RECOVERY_DONE:
+            return None
+        D, L = self.buffers.D, self.buffers.L  # a plant silent until now must look alive to the reset
+        self._wait(lambda: True if D[D_FRESH_N] >= L[L_ALIVE_N] else None)
+        return outcome.message
 
     def _heartbeat(self, request: Request) -> dict[str, Any]:
         """Liveness; with deadman=arm it arms (and later heartbeats refresh) the deadman. The lease

@@ -13,15 +13,14 @@ docs/DAEMON.md lists every key.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 from rt_core.control import PRESETS, ControllerConfig, ControllerConfigError, preset
-from rt_core.params import ItbotParams, ParamError, with_overrides
+from rt_core.params import ItbotParams, ParamError, check_table, read_toml, with_overrides
 from rt_core.protocol import DEFAULT_COMMAND_ENDPOINT, DEFAULT_TELEMETRY_ENDPOINT, is_local_endpoint
-from rt_core.safety import SafetyConfig, SafetyConfigError
+from rt_core.safety import SafetyConfig, SafetyConfigError, pack_limits
 
 PHYSICAL_SECTIONS = ("robot", "joint1", "joint2", "amplifier", "timing")
 SECTIONS = (*PHYSICAL_SECTIONS, "daemon", "security", "safety", "controller", "plant")
@@ -59,7 +58,7 @@ class DaemonConfig:
 
     @classmethod
     def from_mapping(cls, values: dict[str, Any]) -> DaemonConfig:
-        _known("daemon", values, {f.name for f in fields(cls)})
+        check_table("daemon", values, {f.name for f in fields(cls)}, ConfigError)
         return cls(**values)
 
     def with_changes(self, **changes: Any) -> DaemonConfig:
@@ -92,7 +91,7 @@ class SecurityConfig:
 
     @classmethod
     def from_mapping(cls, values: dict[str, Any]) -> SecurityConfig:
-        _known("security", values, {f.name for f in fields(cls)})
+        check_table("security", values, {f.name for f in fields(cls)}, ConfigError)
         return cls(**values)
 
 
@@ -138,14 +137,6 @@ def _check(where: str, value: Any, m: dict[str, Any]) -> Any:
     return value if kind in ("int", "int?") else float(value)
 
 
-def _known(section: str, values: Any, valid: set[str]) -> None:
-    if not isinstance(values, dict):
-        raise ConfigError(f"[{section}] must be a table of key = value")
-    for key in values:
-        if key not in valid:
-            raise ConfigError(f"unknown key [{section}] {key}; valid: {', '.join(sorted(valid))}")
-
-
 _CONTROLLER_KEYS = {"preset", "covariances", "kind", "kp", "kd", "p0", "q", "r", "include_rotor",
                     "friction_comp"}
 
@@ -153,7 +144,7 @@ _CONTROLLER_KEYS = {"preset", "covariances", "kind", "kp", "kd", "p0", "q", "r",
 def controller_from_mapping(values: dict[str, Any]) -> tuple[ControllerConfig, str]:
     """`[controller]`: preset (default tuned), optional covariances (another preset) and kind, then
     any ControllerConfig field. Returns the config and a label for status."""
-    _known("controller", values, _CONTROLLER_KEYS)
+    check_table("controller", values, _CONTROLLER_KEYS, ConfigError)
     name = values.get("preset", "tuned")
     cov = values.get("covariances")
     for key, v in (("preset", name), ("covariances", cov)):
@@ -195,16 +186,17 @@ def parse_config(data: dict[str, Any], source: str = "config") -> RtConfig:
         except (ParamError, TypeError) as exc:
             raise ConfigError(str(exc)) from None
         controller, label = controller_from_mapping(data.get("controller", {}))
-        _known("safety", data.get("safety", {}), {f.name for f in fields(SafetyConfig)})
+        check_table("safety", data.get("safety", {}), {f.name for f in fields(SafetyConfig)}, ConfigError)
         try:
             safety = SafetyConfig.from_mapping(data.get("safety", {}))
+            pack_limits(safety, params)  # the limits that depend on the machine (hall resolution)
         except (SafetyConfigError, TypeError) as exc:
             raise ConfigError(str(exc)) from None
         daemon = DaemonConfig.from_mapping(data.get("daemon", {}))
         security = SecurityConfig.from_mapping(data.get("security", {}))
         check_exposure(daemon, security)
         raw = data.get("plant", {})
-        _known("plant", raw, set(raw) if isinstance(raw, dict) else set())
+        check_table("plant", raw, set(raw) if isinstance(raw, dict) else set(), ConfigError)
         plant = dict(raw)
         kind = plant.pop("kind", "virtual")
         if not isinstance(kind, str):
@@ -218,14 +210,7 @@ def load_config(path: str | Path | None) -> RtConfig:
     """Read and validate an `itbot rt` TOML file (None: all defaults)."""
     if path is None:
         return RtConfig()
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise ConfigError(f"cannot read config file {path}: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
-    cfg = parse_config(data, str(path))
+    cfg = parse_config(read_toml(path, "config file", ConfigError), str(path))
     if not cfg.security.curve:
         return cfg
     here = Path(path).parent  # key paths are relative to the file that names them

@@ -8,12 +8,17 @@ Numba's cache is keyed on the source file of each function only, so a cached cal
 copies of kernels it calls from other modules (and of their layout constants). To make that
 impossible, the cache lives in a directory named after a hash of all the project's sources
 (`cache_dir()`): any edit anywhere gives a fresh cache. Override the location with ITBOT_CACHE_DIR.
+Each import marks its cache directory as used (mtime); creating a new one removes the sibling
+`numba-<hash>` directories beyond the `KEEP_CACHES` most recently used (`use_cache`), so edits do
+not pile up stale caches while switching between a few checkouts still finds each one compiled.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import re
+import shutil
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -24,6 +29,8 @@ from typing import Any
 import numba
 
 _PACKAGES = ("rt_core", "fpga_sim", "drivers", "itbot")
+KEEP_CACHES = 3  # cache directories kept, the current one included
+_CACHE_NAME = re.compile(r"numba-[0-9a-f]{16}")  # what cache_dir() names; nothing else is ever removed
 
 
 def cache_dir() -> Path:
@@ -39,7 +46,49 @@ def cache_dir() -> Path:
     return Path(base) / f"numba-{digest.hexdigest()[:16]}"
 
 
-numba.config.CACHE_DIR = str(cache_dir())
+def use_cache(path: Path, keep: int = KEEP_CACHES) -> None:
+    """Mark the cache directory `path` as just used; if it is new, create it and prune its siblings.
+
+    Best effort: an unwritable cache root, or another process creating or pruning at the same time,
+    is not an error (Numba then compiles without caching or recreates what it needs)."""
+    try:
+        path.mkdir(parents=True)
+    except FileExistsError:
+        try:
+            os.utime(path)
+        except OSError:
+            pass
+        return
+    except OSError:
+        return
+    prune_caches(path, keep)
+
+
+def prune_caches(current: Path, keep: int = KEEP_CACHES) -> None:
+    """Remove the `numba-<hash>` directories beside `current` except the `keep` - 1 most recently
+    used (by mtime); `current` itself, symbolic links and anything not named like a cache are never
+    touched, and entries that vanish or cannot be removed are skipped."""
+    others = []
+    try:
+        with os.scandir(current.parent) as entries:
+            for entry in entries:
+                if entry.name == current.name or not _CACHE_NAME.fullmatch(entry.name):
+                    continue
+                try:
+                    if entry.is_dir(follow_symlinks=False):
+                        others.append((entry.stat(follow_symlinks=False).st_mtime, entry.name))
+                except OSError:
+                    continue
+    except OSError:
+        return
+    others.sort(reverse=True)
+    for _, name in others[max(keep - 1, 0):]:
+        shutil.rmtree(current.parent / name, ignore_errors=True)
+
+
+_CACHE_DIR = cache_dir()
+use_cache(_CACHE_DIR)
+numba.config.CACHE_DIR = str(_CACHE_DIR)
 
 
 def njit(fn: Callable[..., Any]) -> Callable[..., Any]:

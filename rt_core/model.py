@@ -104,15 +104,20 @@ def bias_sc_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: float, dq1: fl
 
 
 @njit
+def solve_mass_k(m11: float, m12: float, m22: float, r1: float, r2: float) -> tuple[float, float]:
+    """M^-1 r for the inertia M = [[m11, m12], [m12, m22]], by the closed-form 2x2 inverse: the one
+    solve shared by the forward dynamics and the controller's applied flat input."""
+    inv_det = 1.0 / (m11 * m22 - m12 * m12)
+    return ((m22 * r1 - m12 * r2) * inv_det, (m11 * r2 - m12 * r1) * inv_det)
+
+
+@njit
 def forward_dynamics_sc_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: float, dq1: float,
                           dq2: float, tau1: float, tau2: float) -> tuple[float, float]:
     """Joint accelerations M^-1 (tau - C dq - G), by the closed-form 2x2 inverse."""
     m11, m12, m22 = mass_sc_k(P, c2)
     b1, b2 = bias_sc_k(P, s1, c1, s2, c2, dq1, dq2)
-    r1 = tau1 - b1
-    r2 = tau2 - b2
-    inv_det = 1.0 / (m11 * m22 - m12 * m12)
-    return ((m22 * r1 - m12 * r2) * inv_det, (m11 * r2 - m12 * r1) * inv_det)
+    return solve_mass_k(m11, m12, m22, tau1 - b1, tau2 - b2)
 
 
 @njit

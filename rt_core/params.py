@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Collection
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -223,19 +224,39 @@ def validate_params(p: ItbotParams) -> None:
         raise ParamError(f"[timing] rt_dt / fpga_dt = {ratio}: must be a whole number >= 1")
 
 
+def check_table(section: str, values: Any, valid: Collection[str], error: type[Exception]) -> None:
+    """Raise `error` unless `values` is a TOML table whose keys are all in `valid`: the one wording of
+    this check for every configuration section (parameters, daemon), so a typo reads the same
+    everywhere."""
+    if not isinstance(values, dict):
+        raise error(f"[{section}] must be a table of key = value")
+    for key in values:
+        if key not in valid:
+            raise error(f"unknown key [{section}] {key}; valid: {', '.join(sorted(valid))}")
+
+
+def read_toml(path: str | Path, what: str, error: type[Exception]) -> dict[str, Any]:
+    """The TOML document at `path`; an unreadable or malformed file raises `error` naming `what` and
+    the file, as every configuration loader (parameters, daemon, CAN) reports it."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except OSError as exc:
+        raise error(f"cannot read {what} {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{what} {path} is not valid TOML: {exc}") from None
+
+
 def with_overrides(base: ItbotParams, overrides: dict[str, dict[str, Any]]) -> ItbotParams:
     """Return `base` with `{section: {field: value}}` applied; unknown names are a ParamError."""
     sections = {}
     for section, values in overrides.items():
         if section not in _SECTIONS:
             raise ParamError(f"unknown section [{section}]; valid: {', '.join(_SECTIONS)}")
-        if not isinstance(values, dict):
-            raise ParamError(f"[{section}] must be a table of key = value")
         obj = getattr(base, section)
         valid = {f.name: f for f in fields(obj)}
+        check_table(section, values, valid, ParamError)
         for key, value in values.items():
-            if key not in valid:
-                raise ParamError(f"unknown key [{section}] {key}; valid: {', '.join(sorted(valid))}")
             default = valid[key].default
             if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
                 values = {**values, key: float(value)}
@@ -248,13 +269,7 @@ def load_params(path: str | Path | None = None, base: ItbotParams | None = None)
     base = base or ItbotParams()
     if path is None:
         return base
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise ParamError(f"cannot read parameter file {path}: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParamError(f"parameter file {path} is not valid TOML: {exc}") from None
+    data = read_toml(path, "parameter file", ParamError)
     try:
         return with_overrides(base, data)
     except TypeError as exc:

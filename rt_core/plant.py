@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -36,10 +37,15 @@ SENS_TRUE_Q1 = 14  # true joint state where the plant knows it (simulation); NaN
 SENS_TRUE_Q2 = 15  # For metrics and tests only: the controller must never read these.
 SENS_TRUE_DQ1 = 16
 SENS_TRUE_DQ2 = 17
-SENS_SIZE = 18
+SENS_VOLT1 = 18  # mean motor voltage over this sample's period (V, motor sign); NaN where the plant has
+SENS_VOLT2 = 19  # none. With SENS_IMEAN it gives the motor speed by back-EMF, independent of the counts.
+SENS_IMEAN1 = 20  # mean motor current over the same period (A, motor sign); NaN where none
+SENS_IMEAN2 = 21
+SENS_SIZE = 22
 
 SENS_NAMES = ("q1", "q2", "count1", "count2", "effort1", "effort2", "effort_kind", "fx", "fy",
-              "status1", "status2", "t", "fresh", "fault", "true_q1", "true_q2", "true_dq1", "true_dq2")
+              "status1", "status2", "t", "fresh", "fault", "true_q1", "true_q2", "true_dq1", "true_dq2",
+              "volt1", "volt2", "i_mean1", "i_mean2")
 
 EFFORT_CURRENT = 0.0  # SENS_EFFORT* are measured motor currents (A)
 EFFORT_TORQUE = 1.0  # SENS_EFFORT* are joint torques actual (N m), e.g. CiA 402 0x6077 scaled
@@ -57,6 +63,29 @@ FAULT_SENSOR = 3.0  # a sensor reading is invalid (NaN, out of range)
 
 class PlantError(RuntimeError):
     """A plant that cannot be configured, opened or used: the message says what to change."""
+
+
+# Recovery.state values
+RECOVERY_NONE = "none"  # nothing latched in the plant: nothing to recover
+RECOVERY_RUNNING = "running"  # the recovery sequence is under way in the exchanges
+RECOVERY_DONE = "done"  # the latched fault is cleared: the plant works again (torque still as commanded)
+RECOVERY_FAILED = "failed"  # the fault stays latched: `message` names the cause that persists
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """Where a plant's recovery from a latched fault stands (`Plant.request_recovery`,
+    `Plant.recovery`). Immutable, so that another thread may read the latest one safely."""
+
+    state: str = RECOVERY_NONE
+    message: str = ""  # what was recovered, what is under way, or which cause persists
+    cycles: int = 0  # exchanges the recovery has taken so far
+    max_cycles: int = 0  # exchanges it may take at most before it fails
+
+    @property
+    def final(self) -> bool:
+        """True once the outcome is known (nothing to do, done or failed)."""
+        return self.state != RECOVERY_RUNNING
 
 
 def new_sensors() -> np.ndarray:
@@ -133,6 +162,18 @@ class Plant(ABC):
         (None: both, or joint 0 for per-drive faults); `counts` and `cycles` as the fault needs.
         Called between two exchanges, from the RT thread. Raises PlantError when not supported."""
         raise PlantError(f"the {self.kind} plant cannot simulate faults")
+
+    def request_recovery(self) -> Recovery:
+        """Start clearing a fault the backend latched itself (drive fault, lost link), for a reset.
+        Must not block: the backend works through its recovery in the following exchanges and
+        reports the outcome in `recovery()`; it clears the latch only once the cause is gone, and
+        never applies torque the loop did not command. Called from the RT thread between two
+        exchanges. Default: the backend latches nothing, so there is nothing to recover."""
+        return Recovery()
+
+    def recovery(self) -> Recovery:
+        """The progress of the last `request_recovery` (RT thread, between exchanges)."""
+        return Recovery()
 
     def stats(self) -> dict[str, float]:
         """Backend counters (timeouts, stale replies, ...) as plain numbers, for status reports."""

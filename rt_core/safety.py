@@ -6,9 +6,11 @@ docs/STATE_MACHINE.md). `pack_limits` turns it, with the machine parameters, int
 (`F_*`) with a joint and a value, and `fault_message` turns those into the text status shows,
 e.g. "FOLLOWING_ERROR: joint 2 error 0.0712 rad exceeds 0.0500 rad".
 
-The codes are numbered in the order the cycle evaluates its checks, root causes first (a dead plant
-also makes the estimate drift, a drifting estimate also makes a following error): when several checks
-trip in the same cycle, the first one is the fault that is kept.
+The cycle evaluates its checks root causes first (a dead plant also makes the estimate drift, a
+drifting estimate also makes a following error): when several checks trip in the same cycle, the first
+one is the fault that is kept. The codes follow that order, except SENSOR_STUCK and SPEED_MISMATCH,
+added later with the next free codes so that existing codes keep their meaning: they are evaluated
+right after DEADLINE_MISSED (a stuck sensor also makes a following error).
 """
 
 from __future__ import annotations
@@ -35,13 +37,16 @@ F_JOINT_LIMIT = 8  # estimated angle beyond the joint range widened by position_
 F_VELOCITY = 9  # |dq_hat| above dq_max + velocity_margin
 F_FOLLOWING = 10  # |q_ref - q_hat| above following_error
 F_SATURATION = 11  # torque saturated for saturation_cycles consecutive cycles
-F_COUNT = 12
+F_SENSOR_STUCK = 12  # a joint's reading unchanged while its reference travelled stuck_travel
+F_SPEED_MISMATCH = 13  # the back-EMF says the joint moved emf_travel more than the estimate says
+F_COUNT = 14
 
 FAULT_NAMES = ("NONE", "PLANT_FAULT", "PLANT_SILENT", "SENSOR_INVALID", "ESTIMATOR_INVALID", "INNOVATION",
                "DEADLINE_MISSED", "HEARTBEAT_LOST", "JOINT_LIMIT", "VELOCITY_LIMIT", "FOLLOWING_ERROR",
-               "TORQUE_SATURATION")
+               "TORQUE_SATURATION", "SENSOR_STUCK", "SPEED_MISMATCH")
 FAULT_CODES = {name: code for code, name in enumerate(FAULT_NAMES)}
-TORQUE_CHECKS = frozenset({F_DEADLINE, F_JOINT_LIMIT, F_VELOCITY, F_FOLLOWING, F_SATURATION})
+TORQUE_CHECKS = frozenset({F_DEADLINE, F_JOINT_LIMIT, F_VELOCITY, F_FOLLOWING, F_SATURATION, F_SENSOR_STUCK,
+                           F_SPEED_MISMATCH})
 """Checks that only run while torque is on (ENABLED, RUNNING, STOPPING); the others always run."""
 
 FAULT_MEANINGS = {
@@ -58,6 +63,12 @@ FAULT_MEANINGS = {
     F_VELOCITY: "estimated speed above dq_max of the parameters plus `velocity_margin`",
     F_FOLLOWING: "|q_ref - q_hat| above `following_error`",
     F_SATURATION: "the torque request was limited for `saturation_cycles` consecutive cycles",
+    F_SENSOR_STUCK: "a joint's measured angle stayed exactly the same while its reference travelled "
+                    "`stuck_travel` (a frozen sensor, or a joint blocked hard)",
+    F_SPEED_MISMATCH: "the joint speed by the motor's back-EMF (mean voltage and current of each period), "
+                      "integrated where it exceeds the estimated speed by more than `emf_speed_tolerance` "
+                      "(plus the resistance uncertainty), reached `emf_travel`: a stuck or slipping "
+                      "position sensor, or wrong motor constants; only on plants that report voltages",
 }
 
 # ------------------------------------------------------------------ limits vector L (read by the kernel)
@@ -79,7 +90,17 @@ L_START_TOL = 19  # largest distance (rad) between a task's first sample and the
 L_HOLD_SPEED = 20  # enable above this speed (rad/s) first stops smoothly
 L_RAMP_N = 21  # cycles over which gain changes are ramped (0 = at once)
 L_HB_TIMEOUT = 22  # deadman timeout (s)
-L_SIZE = 23
+L_STUCK = 23  # reference travel (rad) with an unchanged reading that means a stuck sensor
+L_EMF_R = 24  # 2: motor terminal resistance (ohm), nominal
+L_EMF_IND = 26  # 2: motor inductance (H)
+L_EMF_K = 28  # 2: back-EMF volts per joint rad/s, DIR N ke
+L_EMF_TOL = 30  # speed difference always tolerated (rad/s, joint)
+L_EMF_RUNC = 31  # relative uncertainty of the resistance: tolerance grows by RUNC R |i| / (N ke)
+L_EMF_TRAVEL = 32  # CUSUM of the speed difference beyond tolerance (rad) that trips SPEED_MISMATCH
+L_SIZE = 33
+
+
+STUCK_MIN_COUNTS = 4  # stuck_travel below this many counts would trip on a healthy arm tracking slowly
 
 
 class SafetyConfigError(ValueError):
@@ -117,6 +138,14 @@ class SafetyConfig:
                                 "largest move between planning a task and starting it")
     hold_speed: float = _f(0.05, "rad/s", 0.0, 10.0, "enable while faster than this stops smoothly first")
     gain_ramp_time: float = _f(0.2, "s", 0.0, 10.0, "set_gains / set_controller ramp the gains over this")
+    stuck_travel: float = _f(0.02, "rad", 0.0, 1.0, "reference travel with a bit-identical joint reading "
+                             "that means a stuck sensor (at least 4 hall counts)", lo_open=True)
+    emf_speed_tolerance: float = _f(0.1, "rad/s", 0.01, 10.0, "joint speed difference between back-EMF "
+                                    "and estimate always tolerated")
+    emf_resistance_uncertainty: float = _f(0.3, "-", 0.0, 1.0, "relative error of the nominal motor "
+                                           "resistance (copper: +0.4 %/K): widens the tolerance with current")
+    emf_travel: float = _f(0.015, "rad", 0.001, 1.0, "distance the back-EMF speed may run ahead of the "
+                           "estimate beyond the tolerance (a CUSUM)")
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -171,6 +200,20 @@ def pack_limits(safety: SafetyConfig, params: ItbotParams) -> np.ndarray:
     L[L_HOLD_SPEED] = safety.hold_speed
     L[L_RAMP_N] = round(safety.gain_ramp_time / dt)
     L[L_HB_TIMEOUT] = safety.heartbeat_timeout
+    coarsest = max(j.rad_per_count for j in params.joints)
+    if safety.stuck_travel < STUCK_MIN_COUNTS * coarsest:
+        raise SafetyConfigError(
+            f"[safety] stuck_travel = {safety.stuck_travel!r}: must be at least {STUCK_MIN_COUNTS} hall "
+            f"counts ({STUCK_MIN_COUNTS * coarsest:.5f} rad on this machine): a tracking arm can stay within "
+            "one count while the reference wanders inside it")
+    L[L_STUCK] = safety.stuck_travel
+    for k, j in enumerate(params.joints):
+        L[L_EMF_R + k] = j.resistance
+        L[L_EMF_IND + k] = j.inductance
+        L[L_EMF_K + k] = j.direction * j.gear_ratio * j.kt  # ke = kt in SI units
+    L[L_EMF_TOL] = safety.emf_speed_tolerance
+    L[L_EMF_RUNC] = safety.emf_resistance_uncertainty
+    L[L_EMF_TRAVEL] = safety.emf_travel
     return L
 
 
@@ -205,6 +248,12 @@ def fault_message(code: int, joint: int, value: float, limit: float) -> str:
         detail = f"{j}error {abs(value):.4f} rad exceeds {limit:.4f} rad"
     elif code == F_SATURATION:
         detail = f"{j}torque saturated for {value:.0f} consecutive cycles (limit {limit:.0f})"
+    elif code == F_SENSOR_STUCK:
+        detail = (f"{j}reading unchanged while the reference travelled {value:.4f} rad "
+                  f"(limit {limit:.4f} rad): a stuck sensor or a blocked joint")
+    elif code == F_SPEED_MISMATCH:
+        detail = (f"{j}back-EMF speed ran {value:+.4f} rad ahead of the estimate beyond its tolerance "
+                  f"(limit {limit:.4f} rad): a stuck or slipping position sensor, or wrong motor constants")
     else:
         detail = f"{j}value {value} limit {limit}"
     return f"{name}: {detail}"

@@ -12,7 +12,6 @@ The RT loop never touches this socket; the handler passes commands to it through
 from __future__ import annotations
 
 import logging
-import threading
 from collections import Counter
 from dataclasses import replace
 from typing import Any, Protocol
@@ -34,10 +33,36 @@ from rt_core.protocol import (
     is_local_endpoint,
 )
 from rt_core.security import CurveKeys, LeaseManager, RateLimiter
+from rt_core.worker import WorkerThread
 
 log = logging.getLogger(__name__)
 
 HARD_LIMIT_FACTOR = 16  # frames above this many times the request limit are not even received
+
+
+def refuse_unprotected_bind(endpoint: str, allow_remote: bool, curve: CurveKeys | None) -> None:
+    """ValueError for an endpoint other hosts could reach, unless CURVE guards it or the caller
+    explicitly allows remote access: one rule for every socket the daemon binds."""
+    if not (allow_remote or curve) and not is_local_endpoint(endpoint):
+        raise ValueError(f"refusing to bind {endpoint}: not loopback and no CURVE keys")
+
+
+def bind_server_socket(context: zmq.Context, kind: int, endpoint: str, options: dict[int, int],
+                       curve: CurveKeys | None) -> tuple[zmq.Socket, str]:
+    """A socket of `kind` with `options` (and the CURVE server keys, if any) bound to `endpoint`, and
+    the endpoint it got (a "*" port resolved). Shared by the daemon's bound sockets (commands,
+    telemetry); a failed bind closes the socket again, so a busy port raises and leaks nothing."""
+    sock = context.socket(kind)
+    for opt, value in options.items():
+        sock.setsockopt(opt, value)
+    if curve is not None:
+        curve.apply_server(sock)
+    try:
+        sock.bind(endpoint)
+    except zmq.ZMQError:
+        sock.close()
+        raise
+    return sock, sock.getsockopt_string(zmq.LAST_ENDPOINT)
 
 
 class CommandRejected(ProtocolError):
@@ -67,8 +92,7 @@ class CommandServer:
                  context: zmq.Context | None = None, max_request_bytes: int = MAX_REQUEST_BYTES,
                  poll_ms: int = 50, allow_remote: bool = False, curve: CurveKeys | None = None,
                  lease: LeaseManager | None = None, limiter: RateLimiter | None = None) -> None:
-        if not (allow_remote or curve) and not is_local_endpoint(endpoint):
-            raise ValueError(f"refusing to bind {endpoint}: not loopback and no CURVE keys")
+        refuse_unprotected_bind(endpoint, allow_remote, curve)
         self.handler = handler
         self.curve = curve
         self.lease = lease
@@ -79,49 +103,32 @@ class CommandServer:
         self._own_context = context is None
         self._poll_ms = poll_ms
         self._socket: zmq.Socket | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
+        self._worker = WorkerThread(self._serve, "itbot-commands", "command server")
         self.endpoint: str | None = None  # the bound endpoint (resolves a "*" port)
         self.requests = 0
         self.errors: Counter[str] = Counter()
 
     def start(self) -> None:
         """Bind in the caller's thread (so a busy port raises here), then serve in a new thread."""
-        if self._thread is not None:
-            raise RuntimeError("server already started")
+        self._worker.start(self._bind)
+
+    def _bind(self) -> None:
         if self._context is None:
             self._context = zmq.Context()
-        sock = self._context.socket(zmq.REP)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.setsockopt(zmq.MAXMSGSIZE, HARD_LIMIT_FACTOR * self.max_request_bytes)
-        if self.curve is not None:
-            self.curve.apply_server(sock)
-        try:
-            sock.bind(self._requested_endpoint)
-        except zmq.ZMQError:
-            sock.close()
-            raise
-        self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
-        self._socket = sock
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._serve, name="itbot-commands", daemon=True)
-        self._thread.start()
+        options = {zmq.LINGER: 0, zmq.MAXMSGSIZE: HARD_LIMIT_FACTOR * self.max_request_bytes}
+        self._socket, self.endpoint = bind_server_socket(self._context, zmq.REP, self._requested_endpoint,
+                                                         options, self.curve)
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stop serving, close the socket (and the context if the server created it)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                raise RuntimeError("command server thread did not stop")
-            self._thread = None
+        self._worker.stop(timeout)
         if self._own_context and self._context is not None:
             self._context.term()
             self._context = None
 
     @property
     def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive()
+        return self._worker.running
 
     def stats(self) -> dict[str, Any]:
         """Request count and error replies by code (for the daemon's status)."""
@@ -179,7 +186,7 @@ class CommandServer:
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)
         try:
-            while not self._stop.is_set():
+            while not self._worker.stopping.is_set():
                 if not poller.poll(self._poll_ms):
                     continue
                 frames = sock.recv_multipart(copy=False)

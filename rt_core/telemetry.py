@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -38,10 +37,11 @@ from rt_core.protocol import (
     STATE_WIDTH,
     TOPIC_STATE,
     TOPIC_STATUS,
-    is_local_endpoint,
     to_plain,
 )
 from rt_core.security import CurveKeys
+from rt_core.server import bind_server_socket, refuse_unprotected_bind
+from rt_core.worker import WorkerThread
 
 log = logging.getLogger(__name__)
 
@@ -196,8 +196,7 @@ class TelemetryPublisher:
                  sndhwm: int = 100, sndbuf: int = 256 * 1024, count_drops: bool = False,
                  allow_remote: bool = False, curve: CurveKeys | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        if not (allow_remote or curve) and not is_local_endpoint(endpoint):
-            raise ValueError(f"refusing to bind {endpoint}: not loopback and no CURVE keys")
+        refuse_unprotected_bind(endpoint, allow_remote, curve)
         self.curve = curve
         self.count_drops = count_drops
         self.reader = RingReader(ring, ring_seq)
@@ -212,8 +211,7 @@ class TelemetryPublisher:
         self._context = context
         self._own_context = context is None
         self._socket: zmq.Socket | None = None
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
+        self._worker = WorkerThread(self._run, "itbot-telemetry", "telemetry")
         self._next_status = -math.inf
         self.endpoint: str | None = None
         self.samples_sent = 0
@@ -244,36 +242,16 @@ class TelemetryPublisher:
             return
         if self._context is None:
             self._context = zmq.Context()
-        sock = self._context.socket(zmq.XPUB)
-        for opt, value in self._sockopts.items():
-            sock.setsockopt(opt, value)
-        if self.curve is not None:
-            self.curve.apply_server(sock)
-        try:
-            sock.bind(self._requested_endpoint)
-        except zmq.ZMQError:
-            sock.close()
-            raise
-        self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
-        self._socket = sock
+        self._socket, self.endpoint = bind_server_socket(self._context, zmq.XPUB, self._requested_endpoint,
+                                                         self._sockopts, self.curve)
 
     def start(self) -> None:
         """Open, then poll every `interval` seconds in a thread until `stop()`."""
-        if self._thread is not None:
-            raise RuntimeError("publisher already started")
-        self.open()
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="itbot-telemetry", daemon=True)
-        self._thread.start()
+        self._worker.start(self.open)
 
     def stop(self, timeout: float = 2.0) -> None:
         """Stop the thread, close the socket (and the context if the publisher created it)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                raise RuntimeError("telemetry thread did not stop")
-            self._thread = None
+        self._worker.stop(timeout)
         if self._socket is not None:
             self._socket.close(linger=0)
             self._socket = None
@@ -350,7 +328,7 @@ class TelemetryPublisher:
 
     def _run(self) -> None:
         errors = 0
-        while not self._stop.wait(self.interval):
+        while not self._worker.stopping.wait(self.interval):
             try:
                 self.poll_once()
             except zmq.ContextTerminated:

@@ -27,8 +27,9 @@ PHYSICS = '[robot]\nmounting = "horizontal"\n'
 CONFIG = PHYSICS + "[safety]\nmissed_deadlines = 100000\nsilence_cycles = {silence}\n{extra}"
 # A starved FPGA-sim process freezes virtual time (it runs only the newest queued step) while the RT
 # side keeps predicting real-time motion: after a long freeze the innovation and following error grow
-# although nothing is wrong with the robot. The fpga tests tolerate that; test_cycle.py tests the checks.
-FPGA_SAFETY = "innovation_counts = 300\nfollowing_error = 0.3\n"
+# although nothing is wrong with the robot, and the back-EMF speed (the plant's) parts from the
+# estimate's. The fpga tests tolerate that; test_cycle.py and test_stuck_sensor.py test the checks.
+FPGA_SAFETY = "innovation_counts = 300\nfollowing_error = 0.3\nemf_travel = 0.3\n"
 
 
 def free_port():

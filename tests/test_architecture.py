@@ -1,6 +1,7 @@
 """The package layering of docs/ARCHITECTURE.md, checked on the source (every import, even lazy ones
 inside functions): rt_core at the bottom, fpga_sim on rt_core, drivers on both, hmi on the wire
-protocol only, itbot on everything. A cycle or a shortcut across tiers fails here."""
+protocol only (plus the compile-free rt_core.taskspec and rt_core.worker), itbot on everything. A
+cycle or a shortcut across tiers fails here."""
 
 import ast
 from pathlib import Path
@@ -13,7 +14,7 @@ ALLOWED = {
     "rt_core": {"rt_core"},
     "fpga_sim": {"rt_core", "fpga_sim"},
     "drivers": {"rt_core", "fpga_sim", "drivers"},
-    "hmi": {"hmi", "rt_core.protocol", "rt_core.taskspec"},
+    "hmi": {"hmi", "rt_core.protocol", "rt_core.taskspec", "rt_core.worker"},
     "itbot": set(PACKAGES),
 }
 

@@ -97,6 +97,8 @@ def test_defaults_come_from_the_parameters():
     assert j2.rated_torque_mnm == round(0.051 * 1.01 * 1000) == 52
     assert j1.increments_per_turn == 48 and j1.gear_ratio == 100.0 and j1.gear_efficiency == 0.7
     assert c.period_s == DEFAULT_PARAMS.timing.rt_dt
+    assert c.recovery_cycles == 200 and c.with_changes(period_s=0.002).recovery_cycles == 100  # 0.2 s
+    assert c.with_changes(recovery_timeout_s=0.1005).recovery_cycles == 101  # rounded up
 
 
 @pytest.mark.parametrize("changes, match", [
@@ -111,6 +113,9 @@ def test_defaults_come_from_the_parameters():
     ({"drive_consumer_ms": 50}, "must exceed master_heartbeat_ms"),
     ({"master_heartbeat_ms": 0}, "needs master_heartbeat_ms > 0"),
     ({"velocity_tpdo": 1}, "true or false"),
+    ({"recovery_timeout_s": 0.005}, "is 5 cycles of period_s = 0.001; .* needs at least 10"),
+    ({"recovery_timeout_s": 0.05}, "must be at least twice drive_heartbeat_ms = 50"),
+    ({"recovery_timeout_s": 0}, r"recovery_timeout_s = 0: must be in \[0.001, 60\]"),
     ({"naps": 3}, "valid keys: interface, channel"),
 ])
 def test_bad_top_level_values(changes, match):

@@ -155,6 +155,35 @@ def test_heartbeat_producer(rig):
     stopped = time.time()
     time.sleep(0.25)
     assert node.nmt.timestamp < stopped
+    drives.resume_heartbeat(0)  # with the 0x1017 period written above
+    node.nmt.wait_for_heartbeat(1.0)
+    assert node.nmt.timestamp > stopped and node.nmt.state == "PRE-OPERATIONAL"
+
+
+def test_clear_injected_removes_the_causes_but_a_fault_waits_for_its_reset(rig):
+    drives, net, node = rig
+    node.sdo[0x1017].raw = 20
+    reach(drives, net, node, OE)
+    drives.inject_fault(0, persistent=True)
+    drives.stop_heartbeat(0)
+    drives.drop_tpdos(1)
+    drives.corrupt_tpdos(1, 5)
+    drives.inject_error_frames(5)
+    sync(net, 2)
+    assert decoded_state(node) == FAULT
+    node.sdo[0x6040].raw = 0x00
+    node.sdo[0x6040].raw = 0x80
+    assert decoded_state(node) == FAULT  # the cause persists
+    drives.clear_injected()
+    assert decoded_state(node) == FAULT  # gone, but a drive leaves FAULT only on a fault reset
+    node.sdo[0x6040].raw = 0x00
+    node.sdo[0x6040].raw = 0x80
+    assert decoded_state(node) == SOD
+    axis = drives.axes[1]
+    assert (axis.drop, axis.corrupt, drives._error_frames) == (0, 0, 0)
+    resumed = time.time()
+    node.nmt.wait_for_heartbeat(1.0)
+    assert node.nmt.timestamp >= resumed
 
 
 def pdo_setup(node, consumer=0):

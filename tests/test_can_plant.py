@@ -30,6 +30,10 @@ from rt_core.plant import (
     FAULT_DRIVE,
     FAULT_NONE,
     FAULT_REJECTED,
+    RECOVERY_DONE,
+    RECOVERY_FAILED,
+    RECOVERY_NONE,
+    RECOVERY_RUNNING,
     SENS_COUNT1,
     SENS_EFFORT1,
     SENS_EFFORT_KIND,
@@ -270,20 +274,6 @@ def test_drive_fault(plant):
     assert_torque_off(plant, s)
 
 
-def test_reenable_after_a_fault_resets_on_the_rising_edge(plant):
-    s = run(plant, [0.5, 0.2], 5)
-    plant.virtual_drives.inject_fault(0)
-    run(plant, [0.5, 0.2], 3, s)
-    assert s[SENS_FAULT] == FAULT_DRIVE
-    plant.reenable()
-    commands = list(plant.virtual_drives.axes[0].commands)
-    i = commands.index(0x80)
-    assert commands[i - 1] & 0x80 == 0 and commands[i + 1:i + 4] == [0x06, 0x07, 0x0F]
-    s = run(plant, [0.5, 0.2], 3, s)
-    assert s[SENS_FAULT] == FAULT_NONE and plant.fault is None and s[SENS_FRESH] == 1.0
-    assert len(plant.faults) == 1
-
-
 def test_heartbeat_loss(channel, tmp_path):
     cfg = config_file(tmp_path, "drive_heartbeat_ms = 20\nheartbeat_timeout_ms = 60\n")
     with make(channel, config=cfg) as p:
@@ -347,6 +337,204 @@ def test_drive_reset_is_an_nmt_fault(plant, channel):
     assert s[SENS_FAULT] == FAULT_DRIVE
     assert (plant.fault.code, plant.fault.joint) == (CAN_FAULT_NMT, 1)
     assert "boot-up: the drive restarted" in plant.fault.message
+
+
+# ---------------------------------------------------------------- recovery (the daemon's reset)
+
+SOD, RTSO, SO, OE, FAULT = 0x0250, 0x0231, 0x0233, 0x0237, 0x0218  # statuswords of the simulated drive
+
+
+class Wire:
+    """Every RPDO and TPDO 1 and NMT command on the bus, decoded by canopen's PDO maps (set up
+    locally on the observer, no SDO): per joint (controlword, target torque) and statusword."""
+
+    def __init__(self, net, nodes):
+        self.rx, self.tx, self.nmt = [[], []], [[], []], []
+        for k, node in enumerate(nodes):
+            rpdo, tpdo = node.rpdo[1], node.tpdo[1]
+            rpdo.clear()
+            for index in (0x6040, 0x6071):
+                rpdo.add_variable(index)
+            tpdo.clear()
+            for index in (0x6041, 0x6064, 0x6077):
+                tpdo.add_variable(index)
+            for pdo, cob in ((rpdo, 0x201 + k), (tpdo, 0x181 + k)):
+                pdo.cob_id, pdo.enabled = cob, True
+                pdo.subscribe()
+            rpdo.add_callback(lambda m, k=k: self.rx[k].append((m["Controlword"].raw,
+                                                                m["Target torque"].raw)))
+            tpdo.add_callback(lambda m, k=k: self.tx[k].append(m["Statusword"].raw))
+        net.subscribe(0x000, lambda cob, data, ts: self.nmt.append(bytes(data)))
+
+    def wait(self, rpdos, tpdos=None):
+        """Until `rpdos` RPDOs (and `tpdos` TPDOs, default as many) per joint have been decoded."""
+        tpdos = rpdos if tpdos is None else tpdos
+        deadline = time.monotonic() + 5.0
+        while min(map(len, self.rx)) < rpdos or min(map(len, self.tx)) < tpdos:
+            assert time.monotonic() < deadline, (len(self.rx[0]), len(self.tx[0]))
+            time.sleep(0.002)
+
+
+@pytest.fixture
+def wire(observer):
+    return Wire(*observer)
+
+
+def recover(plant, tau=(0.5, 0.2), s=None, pace=0.0):
+    """request_recovery, then exchange (every `pace` s or back to back) until it is final;
+    (outcome, exchanges it took, sensors)."""
+    s = new_sensors() if s is None else s
+    started = plant.request_recovery()
+    assert started.state == RECOVERY_RUNNING and started.cycles == 0, started
+    n = 0
+    while plant.recovery().state == RECOVERY_RUNNING:
+        run(plant, tau, 1, s)
+        time.sleep(pace)
+        n += 1
+        assert n <= started.max_cycles
+    return plant.recovery(), n, s
+
+
+def test_nothing_to_recover_without_a_latched_fault(plant):
+    assert plant.request_recovery().state == RECOVERY_NONE == plant.recovery().state
+    s = run(plant, [0.5, 0.2], 2)
+    assert s[SENS_FAULT] == FAULT_NONE and plant.virtual_drives.axes[0].commands[-1] == 0x0F
+
+
+def test_drive_fault_recovery_frame_by_frame(plant, wire):
+    """A drive fault whose cause persists: every second cycle a fault reset edge, zero torque, the
+    healthy drive enabled with zero torque, and after recovery_cycles the fault stays latched with
+    the reason; the cause gone: edge, shutdown, switch on, enable, latch cleared in 4 cycles, and
+    only then the loop's torque again."""
+    vd = plant.virtual_drives
+    tau = [0.5, 0.2]
+    s = run(plant, tau, 5)
+    vd.inject_fault(1, persistent=True)
+    run(plant, tau, 3, s)  # fault reaction + EMCY, FAULT; the other drive quick stopped
+    assert s[SENS_FAULT] == FAULT_DRIVE and plant.fault.code == CAN_FAULT_EMCY
+    wire.wait(8)
+    n0 = 8
+    assert wire.tx[1][n0 - 1] == FAULT and wire.tx[0][n0 - 1] == SOD
+    limit = plant.config.recovery_cycles
+    assert limit == 200  # recovery_timeout_s 0.2 s at 1 ms
+
+    outcome, n, s = recover(plant, tau, s)
+    assert (outcome.state, n, outcome.cycles) == (RECOVERY_FAILED, limit, limit)
+    assert "emergency on joint2 (node 2) not recovered within 200 cycles: joint2 (node 2) still reports a " \
+           "fault: statusword 0x0218 (FAULT), last EMCY Code 0x2310, Current" in outcome.message
+    assert s[SENS_FAULT] == FAULT_DRIVE and plant.fault.code == CAN_FAULT_EMCY  # still latched
+    run(plant, tau, 1, s)  # back to quick stop
+    wire.wait(n0 + limit + 1)
+    assert wire.rx[1][n0:n0 + limit] == [(0x80, 0), (0x00, 0)] * (limit // 2)  # the edges do not take
+    assert set(wire.tx[1][n0:n0 + limit]) == {FAULT}
+    assert wire.rx[0][n0:n0 + 4] == [(0x06, 0), (0x07, 0), (0x0F, 0), (0x0F, 0)]
+    assert wire.tx[0][n0:n0 + 3] == [RTSO, SO, OE] and all(t == 0 for _, t in wire.rx[0][n0:n0 + limit])
+    assert wire.rx[0][n0 + limit] == wire.rx[1][n0 + limit] == (0x02, 0)
+
+    vd.clear_fault(1)  # the cause is gone
+    n1 = n0 + limit + 1
+    outcome, n, s = recover(plant, tau, s)
+    assert (outcome.state, n) == (RECOVERY_DONE, 4)
+    assert outcome.message == "can plant: recovered from emergency on joint2 (node 2) in 4 cycles"
+    assert s[SENS_FAULT] == FAULT_NONE and plant.fault is None and s[SENS_FRESH] == 1.0
+    run(plant, tau, 1, s)
+    wire.wait(n1 + 5)
+    assert wire.rx[1][n1:n1 + 5] == [(0x80, 0), (0x06, 0), (0x07, 0), (0x0F, 0),
+                                     (0x0F, round(0.2 / NM_PER_PERMILLE[1]))]
+    assert wire.tx[1][n1:n1 + 4] == [SOD, RTSO, SO, OE]
+    assert wire.rx[0][n1:n1 + 5] == [(0x00, 0), (0x06, 0), (0x07, 0), (0x0F, 0),  # from quick stop active
+                                     (0x0F, round(0.5 / NM_PER_PERMILLE[0]))]
+    assert [e.code for k, e in plant.emcy_log] == [0x2310, 0x0000]  # "error reset" EMCY: not a fault
+    assert len(plant.faults) == 1
+    stats = plant.stats()
+    assert (stats["recoveries"], stats["recovery_failures"], stats["fault_code"]) == (1, 1, 0)
+
+
+def test_recovery_after_a_lost_heartbeat_comes_back(channel, tmp_path):
+    cfg = config_file(tmp_path, "drive_heartbeat_ms = 20\nheartbeat_timeout_ms = 60\n")
+    with make(channel, config=cfg) as p:
+        s = run(p, [0.5, 0.2], 5)
+        p.virtual_drives.stop_heartbeat(0)
+        run_until_fault(p, s)
+        assert p.fault.code == CAN_FAULT_HEARTBEAT
+        outcome, n, s = recover(p, s=s)
+        assert outcome.state == RECOVERY_FAILED and n == p.config.recovery_cycles
+        assert outcome.message.endswith("not recovered within 200 cycles: no heartbeat from joint1 (node 1) "
+                                        "within 60 ms")
+        assert_torque_off(p, s)
+        p.virtual_drives.resume_heartbeat(0)
+        outcome, n, s = recover(p, s=s)
+        assert outcome.state == RECOVERY_DONE and n == 3  # shutdown, switch on, enable; the heartbeat at once
+        run(p, [0.5, 0.2], 5, s)
+        assert s[SENS_FAULT] == FAULT_NONE and p.fault is None and p.virtual_drives.axes[0].target != 0
+        p.virtual_drives.stop_heartbeat(0)
+        run_until_fault(p, s)  # supervised again: a new loss latches again
+        assert p.fault.code == CAN_FAULT_HEARTBEAT
+
+
+def test_recovery_once_the_tpdos_are_back(plant):
+    s = run(plant, [0.5, 0.2], 5)
+    plant.virtual_drives.drop_tpdos(1)
+    run(plant, [0.5, 0.2], 3, s)
+    assert plant.fault.code == CAN_FAULT_TPDO_MISSING
+    outcome, n, s = recover(plant, s=s)
+    assert outcome.state == RECOVERY_FAILED and outcome.message.endswith(": no TPDO from joint2 (node 2)")
+    plant.virtual_drives.drop_tpdos(1, 0)
+    outcome, n, s = recover(plant, s=s)
+    assert outcome.state == RECOVERY_DONE and n == 4  # from disable voltage (no statusword seen)
+    assert s[SENS_FAULT] == FAULT_NONE and s[SENS_FRESH] == 1.0 and plant.stats()["missing2"] == 0
+
+
+def test_recovery_waits_for_the_error_frames_to_stop(plant):
+    s = run(plant, [0.5, 0.2], 5)
+    plant.virtual_drives.inject_error_frames(3)
+    run(plant, [0.5, 0.2], 5, s)
+    assert plant.fault.code == CAN_FAULT_BUS_ERROR
+    plant.virtual_drives.inject_error_frames(10_000)  # the bus stays disturbed
+    outcome, n, s = recover(plant, s=s)
+    assert outcome.state == RECOVERY_FAILED
+    assert ": error frames on the bus in each of the last " in outcome.message
+    plant.virtual_drives.inject_error_frames(0)
+    outcome, n, s = recover(plant, s=s)
+    assert outcome.state == RECOVERY_DONE and s[SENS_FAULT] == FAULT_NONE
+
+
+def test_a_drive_put_in_pre_operational_gets_nmt_start(plant, channel, wire):
+    s = run(plant, [0.5, 0.2], 5)
+    with can.Bus(interface="virtual", channel=channel) as bus:  # another master: node 2 to pre-operational
+        bus.send(can.Message(arbitration_id=0x000, data=[0x80, 2], is_extended_id=False))
+    run_until_fault(plant, s)
+    deadline = time.monotonic() + 2.0
+    while not any(f.code == CAN_FAULT_NMT for f in plant.faults):  # the heartbeat says so within 50 ms
+        assert time.monotonic() < deadline
+        run(plant, [0.5, 0.2], 1, s)
+        time.sleep(0.001)
+    outcome, n, s = recover(plant, s=s, pace=0.001)  # in real time: it waits for an operational heartbeat
+    assert outcome.state == RECOVERY_DONE and plant.virtual_drives.axes[1].nmt == 0x05
+    assert bytes([0x01, 2]) in wire.nmt  # NMT start remote node 2
+    assert s[SENS_FAULT] == FAULT_NONE and s[SENS_FRESH] == 1.0
+
+
+@pytest.mark.parametrize("cause", ["bus_off", "boot_up"])
+def test_bus_off_and_a_restarted_drive_need_a_restart(plant, channel, wire, cause):
+    s = run(plant, [0.5, 0.2], 5)
+    if cause == "bus_off":
+        plant.virtual_drives.inject_error_frames(bus_off=True)
+        expected = "bus-off, which this plant does not recover from in operation"
+    else:
+        with can.Bus(interface="virtual", channel=channel) as bus:
+            bus.send(can.Message(arbitration_id=0x000, data=[0x81, 2], is_extended_id=False))  # reset node 2
+        expected = "joint2 (node 2) restarted (boot-up) and lost the SDO configuration"
+    run(plant, [0.5, 0.2], 2, s)
+    assert s[SENS_FAULT] == FAULT_DRIVE
+    outcome = plant.request_recovery()
+    assert outcome.state == RECOVERY_FAILED and outcome.cycles == 0  # at once, no frame of a recovery
+    assert expected in outcome.message and outcome.message.endswith("restart the daemon")
+    assert plant.recovery() == outcome
+    run(plant, [2.0, 1.0], 3, s)
+    wire.wait(10, 0)  # (node 2 sends no TPDO after its restart)
+    assert s[SENS_FAULT] == FAULT_DRIVE and wire.rx[0][-3:] == wire.rx[1][-3:] == [(0x02, 0)] * 3
+    assert np.all(plant.virtual_drives.current_setpoint == 0.0)
 
 
 # ---------------------------------------------------------------- open and close

@@ -11,12 +11,17 @@ from rt_core.control import K_KP, O_DQHAT, O_QHAT, ControllerConfig
 from rt_core.dfk import S_X
 from rt_core.params import DEFAULT_PARAMS
 from rt_core.plant import (
+    EFFORT_CURRENT,
     SENS_COUNT1,
+    SENS_EFFORT1,
+    SENS_EFFORT_KIND,
     SENS_FAULT,
     SENS_FRESH,
+    SENS_IMEAN1,
     SENS_Q1,
     SENS_STATUS1,
     SENS_T,
+    SENS_VOLT1,
     STATUS_FAULT,
     STATUS_OPERATION_ENABLED,
 )
@@ -32,11 +37,14 @@ from rt_core.safety import (
     F_PLANT_SILENT,
     F_SATURATION,
     F_SENSOR_INVALID,
+    F_SENSOR_STUCK,
+    F_SPEED_MISMATCH,
     F_VELOCITY,
     FAULT_NAMES,
     SafetyConfig,
     SafetyConfigError,
     fault_message,
+    pack_limits,
 )
 from rt_core.telemetry import T_FAULT, T_MODE, T_TAU1
 from rt_core.trajectory import min_jerk_joint
@@ -46,7 +54,7 @@ DT = P.timing.rt_dt
 RPC = np.array([j.rad_per_count for j in P.joints])
 HOME = (0.3, 0.9)  # rad: well inside the limits, gravity-loaded
 LOOSE = dict(following_error=1.0, innovation_counts=10000.0, velocity_margin=10.0, position_margin=0.5,
-             saturation_cycles=100000, silence_cycles=100000, missed_deadlines=100000)
+             stuck_travel=1.0, saturation_cycles=100000, silence_cycles=100000, missed_deadlines=100000)
 
 
 class Harness:
@@ -244,6 +252,147 @@ def test_sustained_torque_saturation():
     seq = run_until_fault(h, 2000, dq=(2.0, 0.0))  # dragged away: kp e + kd de ~ 100 rad/s^2 x M11 > 31 N m
     assert_tripped_with_zero_torque(h, seq, F_SATURATION, 1)
     assert h.fault()[2] == 50
+
+
+def _stuck_run(h, traj):
+    """Start `traj` with the synthetic arm frozen where it is; step until FAULT. Returns the seq of the
+    latching cycle and the reference travel |dq_ref| dt summed over the cycles up to it, computed here
+    from the table (the arm never moves, so the reading never changes)."""
+    assert h.start(traj).ok
+    travel = np.zeros(2)
+    for _ in range(len(traj)):
+        seq = h.seq
+        h.step()
+        travel += np.abs(h.D[[C.D_REF + 1, C.D_REF + 4]]) * DT
+        if h.mode == MODE_FAULT:
+            return seq, travel
+    raise AssertionError("no fault")
+
+
+def test_a_frozen_reading_trips_sensor_stuck_once_the_reference_travelled_stuck_travel():
+    h = Harness(SafetyConfig(**{**LOOSE, "stuck_travel": 0.02})).enabled()
+    q0 = h.b.out[O_QHAT:O_QHAT + 2].copy()
+    traj = min_jerk_joint(q0, (q0[0] + 0.3, q0[1] + 0.1), 1.0, P)  # joint 1 travels faster: trips first
+    seq, travel = _stuck_run(h, traj)
+    assert_tripped_with_zero_torque(h, seq, F_SENSOR_STUCK, 1)
+    _, _, value, limit = h.fault()
+    assert limit == 0.02 and value == pytest.approx(travel[0]) and value >= 0.02
+    assert travel[0] - abs(h.D[C.D_REF + 1]) * DT < 0.02  # one cycle earlier it had not travelled enough
+    assert fault_message(*h.fault()).startswith("SENSOR_STUCK: joint 1 reading unchanged while the reference "
+                                                f"travelled {value:.4f} rad")
+
+
+def test_a_tracking_arm_never_trips_sensor_stuck():
+    h = Harness(SafetyConfig(stuck_travel=4.1 * max(RPC))).enabled()  # the smallest allowed limit
+    h.track = True  # the reading follows the reference, quantised to whole counts
+    q0 = h.b.out[O_QHAT:O_QHAT + 2].copy()
+    for speed_time in (0.5, 3.0, 20.0):  # fast to very slow: slow moves cross a count only now and then
+        traj = min_jerk_joint(q0, (q0[0] + 0.2, q0[1] - 0.1), speed_time, P, dwell=0.1)
+        assert h.start(traj).ok
+        h.step(len(traj) + 2)
+        assert h.mode == MODE_ENABLED and h.fault()[0] == 0
+        traj = min_jerk_joint(h.b.out[O_QHAT:O_QHAT + 2].copy(), q0, speed_time, P, dwell=0.1)
+        assert h.start(traj).ok
+        h.step(len(traj) + 2)
+        assert h.mode == MODE_ENABLED and h.fault()[0] == 0
+
+
+def test_sensor_stuck_travel_restarts_when_the_reading_changes_and_ignores_stale_samples():
+    h = Harness(SafetyConfig(**{**LOOSE, "stuck_travel": 0.02, "silence_cycles": 1000})).enabled()
+    q0 = h.b.out[O_QHAT:O_QHAT + 2].copy()
+    traj = min_jerk_joint(q0, (q0[0] + 0.3, q0[1]), 1.0, P)
+    assert h.start(traj).ok
+    for _ in range(60):  # the reference travels 0.18 rad; a one-count step every 10 ms restarts the travel
+        h.q = h.q + np.array([RPC[0], 0.0])
+        h.step(10)
+        assert h.mode == MODE_RUNNING and h.D[C.D_STILL_TRAVEL] < 0.02
+    h.fresh = False  # stale: no information, no travel (PLANT_SILENT watches this)
+    before = h.D[C.D_STILL_TRAVEL]
+    h.step(50)
+    assert h.mode == MODE_RUNNING and h.D[C.D_STILL_TRAVEL] == before
+
+
+def test_sensor_stuck_does_not_count_while_the_torque_is_off():
+    h = Harness(SafetyConfig(**{**LOOSE, "stuck_travel": 0.02}))
+    h.settle()
+    h.step(500)
+    assert h.mode == MODE_IDLE and h.D[C.D_STILL_TRAVEL] == 0.0
+
+
+def test_stuck_travel_below_four_counts_is_refused_with_the_machine_figure():
+    with pytest.raises(SafetyConfigError, match=r"stuck_travel = 0\.001: must be at least 4 hall counts"):
+        pack_limits(SafetyConfig(stuck_travel=0.001), P)
+
+
+EMF_K = np.array([j.direction * j.gear_ratio * j.kt for j in P.joints])  # V per joint rad/s
+EMF_R = np.array([j.resistance for j in P.joints])
+
+
+def _emf_sample(h, speed, current=(0.0, 0.0)):
+    """Sensor slots of a plant reporting period means: the voltage that a motor turning its joint at
+    `speed` (rad/s) draws with a steady `current` (A), so its back-EMF speed is exactly `speed`."""
+    speed, current = np.asarray(speed, float), np.asarray(current, float)
+    volt = EMF_R * current + EMF_K * speed
+    h.override = {SENS_EFFORT_KIND: EFFORT_CURRENT, SENS_EFFORT1: current[0], SENS_EFFORT1 + 1: current[1],
+                  SENS_IMEAN1: current[0], SENS_IMEAN1 + 1: current[1], SENS_VOLT1: volt[0],
+                  SENS_VOLT1 + 1: volt[1]}
+
+
+def test_speed_mismatch_trips_once_the_back_emf_ran_emf_travel_ahead_of_the_estimate():
+    h = Harness(SafetyConfig(**{**LOOSE, "emf_travel": 0.015, "emf_speed_tolerance": 0.1})).enabled()
+    _emf_sample(h, (0.0, 0.0))
+    h.step(5)  # consistent: the reading and the back-EMF both say "at rest"
+    assert np.all(h.D[C.D_EMF_POS:C.D_EMF_POS + 2] == 0.0) and np.all(h.D[C.D_EMF_NEG:C.D_EMF_NEG + 2] == 0.0)
+    _emf_sample(h, (0.0, -0.5))  # joint 2's motor turns, its reading stands still
+    sums = [0.0]
+    while h.mode == MODE_ENABLED:
+        seq = h.seq
+        h.step()
+        sums.append(sums[-1] + (0.5 + h.b.out[O_DQHAT + 1] - 0.1) * DT)  # -diff - tol, diff = -0.5 - dq_hat
+        assert h.D[C.D_EMF_NEG + 1] == pytest.approx(sums[-1], abs=1e-12)
+    assert_tripped_with_zero_torque(h, seq, F_SPEED_MISMATCH, 2)
+    _, _, value, limit = h.fault()
+    assert value == pytest.approx(-sums[-1]) and limit == 0.015 and sums[-2] < 0.015 <= sums[-1]
+    assert 35 <= len(sums) - 1 <= 40  # 0.015 rad at ~0.4 rad/s beyond the tolerance: ~38 cycles
+    assert fault_message(*h.fault()).startswith("SPEED_MISMATCH: joint 2 back-EMF speed ran -0.015")
+
+
+def test_speed_mismatch_tolerance_grows_with_current_by_the_resistance_uncertainty():
+    safety = SafetyConfig(**{**LOOSE, "emf_travel": 0.005, "emf_speed_tolerance": 0.1,
+                             "emf_resistance_uncertainty": 0.3})
+    current = 4.0  # A: the tolerance on joint 1 becomes 0.1 + 0.3 R 4 / (N ke)
+    tol = 0.1 + 0.3 * EMF_R[0] * current / EMF_K[0]
+    h = Harness(safety).enabled()
+    _emf_sample(h, (0.9 * tol, 0.0), (current, 0.0))
+    h.step(500)
+    assert h.mode == MODE_ENABLED and h.D[C.D_EMF_POS] == 0.0
+    _emf_sample(h, (1.5 * tol, 0.0), (current, 0.0))
+    h.step(500)
+    assert h.mode == MODE_FAULT and h.fault()[:2] == (F_SPEED_MISMATCH, 1)
+
+
+def test_an_oscillating_speed_difference_cancels_a_drift_adds_up():
+    """The filter's lag under a patient's bursts swings both ways; a stuck sensor's error does not."""
+    h = Harness(SafetyConfig(**{**LOOSE, "emf_travel": 0.015, "emf_speed_tolerance": 0.1})).enabled()
+    for k in range(60):  # +-0.5 rad/s in 10-cycle halves, 0.6 s: 0.3 rad of |difference| in all
+        _emf_sample(h, (0.5 if k % 2 else -0.5, 0.0))
+        h.step(10)
+        assert h.mode == MODE_ENABLED and h.D[C.D_EMF_POS] < 0.006 and h.D[C.D_EMF_NEG] < 0.006
+    _emf_sample(h, (0.5, 0.0))
+    h.step(50)
+    assert h.mode == MODE_FAULT and h.fault()[:2] == (F_SPEED_MISMATCH, 1)
+
+
+def test_speed_mismatch_is_off_without_voltages_and_while_the_torque_is_off():
+    h = Harness(SafetyConfig(**{**LOOSE, "emf_travel": 0.001}))
+    h.settle()
+    _emf_sample(h, (2.0, 2.0))
+    h.step(50)  # IDLE: a hand-moved or falling arm with the drives off is not a fault
+    assert h.mode == MODE_IDLE and not np.any(h.D[C.D_EMF_POS:C.D_EMF_NEG + 2])
+    h.override = {k: math.nan for k in (SENS_VOLT1, SENS_VOLT1 + 1, SENS_IMEAN1, SENS_IMEAN1 + 1)}  # CAN
+    assert h.command(C.CMD_ENABLE).ok
+    h.step(50)
+    assert h.mode == MODE_ENABLED and not np.any(h.D[C.D_EMF_POS:C.D_EMF_NEG + 2])
 
 
 def test_non_finite_estimate():

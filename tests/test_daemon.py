@@ -12,12 +12,24 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from dataclasses import replace
 
 import msgpack
 import numpy as np
 import pytest
-from rtd import FPGA_SAFETY, MODE, PHYSICS, TASK, Daemon, assert_gap_free, children, free_port
+import zmq
+from rtd import FPGA_SAFETY, MODE, PHYSICS, START, TASK, Daemon, assert_gap_free, children, free_port
+
+from drivers.virtual import VirtualPlant
+from rt_core.control import preset
+from rt_core.daemon import RtDaemon
+from rt_core.daemon_config import DaemonConfig
+from rt_core.params import DEFAULT_PARAMS, with_overrides
+from rt_core.plant import FAULT_DRIVE, RECOVERY_DONE, RECOVERY_FAILED, RECOVERY_RUNNING, SENS_FAULT, Recovery
+from rt_core.protocol import decode_reply, encode_request
+from rt_core.safety import SafetyConfig
 
 pytestmark = pytest.mark.slow
 
@@ -191,6 +203,7 @@ def _cli(*args, timeout=60):
 @pytest.mark.parametrize("content,args,text", [
     ("[safty]\nx = 1\n", (), "unknown section [safty]"),
     ("[safety]\nfollowing_error = -0.1\n", (), "[safety] following_error = -0.1"),
+    ("[safety]\nstuck_travel = 0.001\n", (), "stuck_travel = 0.001: must be at least 4 hall counts"),
     ("[daemon]\nspin = 1\n", (), "unknown key [daemon] spin"),
     ("", ("--plant-opt", "q0=[1, 2, 3]"), "option q0"),
     ("", ("--can-interface", "vcan0"), "applies to the can plant only"),
@@ -229,3 +242,128 @@ def test_bad_configuration_starts_no_child_process(tmp_path):
                 assert marker.encode() not in fh.read(), f"process {entry} was started"
         except OSError:
             pass
+
+
+# ------------------------------------------------------------------ reset: the plant's recovery (in-process)
+
+
+class LatchingPlant(VirtualPlant):
+    """The virtual plant with a fault of its own, as the CAN plant latches one: FAULT_DRIVE from
+    `latch()` on until a recovery clears it, which takes `needs` exchanges once `cause` is gone and
+    fails after `limit` exchanges while it persists. It reports `limit` as its bound even when
+    `needs` is longer, which is what a stalled machine looks like to the daemon."""
+
+    def __init__(self, **options):
+        super().__init__(**options)
+        self.latched = self.cause = False
+        self.needs, self.limit = 5, 20
+        self.requests = 0
+        self._progress, self._n = Recovery(), 0
+
+    def latch(self, cause):
+        self.cause, self.latched = cause, True
+
+    def exchange(self, tau, sensors):
+        super().exchange(tau, sensors)
+        if self._progress.state == RECOVERY_RUNNING:
+            self._n += 1
+            if not self.cause and self._n >= self.needs:
+                self.latched = False
+                self._progress = Recovery(RECOVERY_DONE, f"latching plant: recovered in {self._n} cycles")
+            elif self.cause and self._n >= self.limit:
+                self._progress = Recovery(RECOVERY_FAILED,
+                                          f"latching plant: the cause persists after {self._n} cycles")
+        if self.latched:
+            sensors[SENS_FAULT] = FAULT_DRIVE
+
+    def request_recovery(self):
+        if not self.latched:
+            return Recovery()
+        if self._progress.state != RECOVERY_RUNNING:
+            self.requests += 1
+            self._n = 0
+            self._progress = Recovery(RECOVERY_RUNNING, "latching plant: recovering", max_cycles=self.limit)
+        return self.recovery()
+
+    def recovery(self):
+        return replace(self._progress, cycles=self._n) if self._progress.state == RECOVERY_RUNNING else \
+            self._progress
+
+
+@pytest.fixture
+def latching():
+    """An in-process daemon (RT loop in a thread) around a LatchingPlant, with a REQ socket."""
+    params = with_overrides(DEFAULT_PARAMS, {"robot": {"mounting": "horizontal"}})
+    plant = LatchingPlant(params=params, q0=tuple(START))
+    cmd = f"tcp://127.0.0.1:{free_port()}"
+    config = DaemonConfig(command_endpoint=cmd, telemetry_endpoint=f"tcp://127.0.0.1:{free_port()}",
+                          lock_memory=False)
+    safety = SafetyConfig(missed_deadlines=100000, silence_cycles=100)
+    daemon = RtDaemon(plant, params, preset("tuned"), safety, config, quiet=True)
+    interval = sys.getswitchinterval()
+    thread = threading.Thread(target=daemon.run, name="test-rt-loop", daemon=True)
+    thread.start()
+    ctx = zmq.Context()
+    req = ctx.socket(zmq.REQ)
+    req.setsockopt(zmq.RCVTIMEO, 5000)
+    req.setsockopt(zmq.LINGER, 0)
+    req.connect(cmd)
+
+    def call(name):
+        req.send(encode_request(name, client="test"))
+        return decode_reply(req.recv())
+
+    deadline = time.monotonic() + 120
+    while not (daemon.running and daemon.status_snapshot()["estimator_ready"]):
+        assert thread.is_alive() and time.monotonic() < deadline
+        time.sleep(0.02)
+    yield daemon, plant, call
+    req.close(0)
+    ctx.term()
+    daemon.request_stop()
+    thread.join(10)
+    sys.setswitchinterval(interval)
+    assert not thread.is_alive()
+
+
+def wait_mode(daemon, mode, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while daemon.status_snapshot()["mode"] != mode:
+        assert time.monotonic() < deadline, daemon.status_snapshot()["fault"]
+        time.sleep(0.01)
+
+
+def test_reset_has_the_plant_recover_its_latched_fault(latching):
+    daemon, plant, call = latching
+    plant.latch(cause=True)
+    wait_mode(daemon, "FAULT")
+    reply = call("reset")  # the plant's recovery fails within its bound: the reason, no change
+    assert (reply.code, reply.message) == ("REJECTED", "'reset' refused: the cause persists: latching plant: "
+                                           "the cause persists after 20 cycles")
+    assert daemon.status_snapshot()["mode"] == "FAULT" and plant.latched
+
+    plant.cause, plant.needs = False, 400  # gone, but its recovery outlasts the daemon's bounded wait
+    reply = call("reset")
+    assert reply.code == "REJECTED", reply
+    assert reply.message.startswith("'reset' refused: recovery in progress (latching plant: recovering, "
+                                    "cycle ")
+    assert reply.message.endswith(" of at most 20); retry")
+    assert daemon.status_snapshot()["mode"] == "FAULT"
+    while not (reply := call("reset")).ok:  # a retry waits for the same recovery, it does not restart it
+        assert reply.message.endswith("; retry"), reply
+    assert reply.result["mode"] == "IDLE"
+    assert reply.result["recovered"] == "latching plant: recovered in 400 cycles"
+    assert plant.requests == 2 and not plant.latched  # the failed one, then the one the retries joined
+    deadline = time.monotonic() + 10
+    while not daemon.status_snapshot()["estimator_ready"]:  # restarted by the reset
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    assert call("enable").result["mode"] == "ENABLED"
+
+
+def test_reset_without_a_plant_fault_asks_the_plant_and_goes_on(latching):
+    daemon, plant, call = latching
+    assert call("estop").ok
+    reply = call("reset")
+    assert reply.ok and reply.result["mode"] == "IDLE" and reply.result["recovered"] is None
+    assert reply.result["cleared"] == "ESTOP" and plant.requests == 0

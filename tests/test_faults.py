@@ -134,24 +134,48 @@ def test_sensor_and_drive_faults_stop_the_torque(idle, fault, args, code, task, 
     report(fault, cycles, code)
 
 
-def test_frozen_sensors_mid_task_are_caught_late_by_the_following_error(tmp_path):
-    """A stuck sensor is the hard case: at rest it is undetectable, and while moving the DFK explains
-    the missing motion as a disturbance, so the innovation stays small and the controller pushes the
-    real arm on while the reference walks away from the frozen reading; FOLLOWING_ERROR ends it once
-    the reference is 0.05 rad from the frozen angle. Its own daemon: the arm coasts on afterwards.
-    docs/RELIABILITY.md reports the numbers; a plausibility check is the open fix."""
+def freeze_and_measure(d, name, code):
+    """Freeze both sensors now; wait for FAULT `code`. Returns the cycles it took and the real arm's
+    largest distance from the reference (rad) from the freeze to the fault."""
+    seq0 = d.status()["seq"]
+    first = inject(d, "freeze")
+    cycles = check_fault(d, first, code, seq0)
+    rows = d.telemetry.until(first + cycles)
+    true_error = np.abs(rows[(rows[:, 0] >= first) & (rows[:, 0] <= first + cycles)][:, 4:6]).max()
+    report(name, cycles, code)
+    print(f"[fault] {name}: largest |q_true - q_ref| before the fault {true_error:.3f} rad")
+    return cycles, true_error
+
+
+def test_frozen_sensors_mid_task_trip_sensor_stuck_before_the_arm_is_far_off(tmp_path):
+    """A stuck sensor mid-move: the DFK explains the missing motion as a growing disturbance (the
+    innovation stays small) and the controller pushes the real arm on; SENSOR_STUCK ends it once the
+    reference travelled `stuck_travel` (0.02 rad) with a bit-identical reading, before the real arm is
+    as far from the reference as the following-error limit (0.05 rad) allows. Its own daemon: the arm
+    coasts on afterwards. docs/RELIABILITY.md §2 has the numbers."""
     d = Daemon(tmp_path, config=FAULT_CONFIG.format(silence=SILENCE, safety=""))
     try:
         d.wait_ready()
         enable(d, task=True)
-        seq0 = d.status()["seq"]
-        first = inject(d, "freeze")
-        cycles = check_fault(d, first, "FOLLOWING_ERROR", seq0)
-        assert cycles <= 1500
-        rows = d.telemetry.until(first + cycles)
-        true_error = np.abs(rows[(rows[:, 0] >= first) & (rows[:, 0] <= first + cycles)][:, 4:6]).max()
-        report("freeze", cycles, "FOLLOWING_ERROR")
-        print(f"[fault] freeze: largest |q_true - q_ref| before the fault {true_error:.3f} rad")
+        time.sleep(1.0)  # TASK's approach and first dwell end ~1.1 s after start; then the 1 s move
+        cycles, true_error = freeze_and_measure(d, "freeze", "SENSOR_STUCK")
+        assert cycles <= 200 and true_error < 0.05
+    finally:
+        d.close()
+
+
+def test_frozen_sensors_at_rest_trip_speed_mismatch_from_the_back_emf(tmp_path):
+    """A stuck sensor while holding: no reference travel, so SENSOR_STUCK is blind, and the DFK's
+    compensation of its residual disturbance lets the gravity-loaded arm drift; the motor's back-EMF
+    (the virtual plant reports the period's mean voltage and current) shows the motion the frozen
+    counts hide. Vertical mounting, its own daemon (the arm falls once the torque is off)."""
+    d = Daemon(tmp_path, config=FAULT_CONFIG.replace(PHYSICS, "").format(silence=SILENCE, safety=""))
+    try:
+        d.wait_ready()
+        enable(d)
+        time.sleep(0.5)  # holding, the estimate settled
+        cycles, true_error = freeze_and_measure(d, "freeze at rest", "SPEED_MISMATCH")
+        assert cycles <= 1500 and true_error < 0.1
     finally:
         d.close()
 
@@ -432,8 +456,9 @@ def can_daemon(tmp_path, heartbeat_ms=1000):
 def test_can_corrupt_tpdos_and_error_frames_below_the_limits_are_counted_not_faults(tmp_path):
     """Corrupt TPDOs (wrong DLC) in 2 cycles and error frames in 2 cycles stay below the CAN plant's
     limits (3 cycles in a row): counted, stale for the RT loop, no fault; TPDOs lost for good are a
-    drive fault (TPDO missing, 3 cycles) and the torque goes off; the latched CAN fault makes reset
-    refuse until the daemon is restarted."""
+    drive fault (TPDO missing, 3 cycles) and the torque goes off; reset is refused while they stay
+    away (the plant's recovery sees no TPDO) and accepted once they are back, without a restart
+    (the reset waits for the plant, silent until then, to look alive again)."""
     d = can_daemon(tmp_path)
     try:
         enable(d, task=True)
@@ -448,7 +473,12 @@ def test_can_corrupt_tpdos_and_error_frames_below_the_limits_are_counted_not_fau
         cycles = check_fault(d, first, "PLANT_FAULT", seq0)
         assert cycles <= 5 and d.status()["plant"]["fault_code"] == CAN_FAULT["tpdo_drop"]
         report("can tpdo_drop", cycles, "PLANT_FAULT")
-        assert d.error("reset") == "REJECTED"
+        reply = reset_reply(d)
+        assert reply["error"]["code"] == "REJECTED" and reply["error"]["message"].endswith(
+            "no TPDO from joint1 (node 1)"), reply
+        inject(d, "none")
+        reply = reset_reply(d)
+        assert reply["ok"] and reply["result"]["mode"] == "IDLE", reply
     finally:
         d.close()
 
@@ -468,5 +498,106 @@ def test_can_drive_fault_heartbeat_loss_corrupt_tpdos_and_bus_off_mid_task(tmp_p
         cycles = check_fault(d, first, "PLANT_FAULT", seq0)
         assert cycles <= bound and d.status()["plant"]["fault_code"] == CAN_FAULT[fault]
         report(f"can {fault}", cycles, "PLANT_FAULT")
+        if fault == "bus_off":  # not recovered in operation: the reply says so
+            inject(d, "none")
+            reply = reset_reply(d)
+            message = reply["error"]["message"]
+            assert reply["error"]["code"] == "REJECTED" and "bus-off" in message, reply
+            assert message.endswith("restart the daemon") and d.status()["mode"] == "FAULT"
+    finally:
+        d.close()
+
+
+def reset_reply(d, timeout=10.0):
+    """The final answer to a reset: retried only while the plant's recovery is still in progress
+    (a VM stall can make it outlast the daemon's bounded wait)."""
+    deadline = time.monotonic() + timeout
+    while not (reply := d.call("reset"))["ok"] and reply["error"]["message"].endswith("; retry"):
+        assert time.monotonic() < deadline, reply
+        time.sleep(0.05)
+    return reply
+
+
+def recovered_then_runs_a_task(d, fault_seq, expected):
+    """Reset once the cause is gone: IDLE with the plant's recovery named, torque zero from the
+    fault until the explicit enable that follows, then a whole task and no fault; the cycles from
+    the reset request to IDLE are returned."""
+    before = d.status()["seq"]
+    reply = reset_reply(d)
+    assert reply["ok"], reply
+    result = reply["result"]
+    assert result["mode"] == "IDLE" and result["recovered"].startswith(expected), result
+    print(f"\n[fault] reset: {result['recovered']}; IDLE {result['seq'] - before} cycles after the request")
+    s = d.wait_ready()  # the filter restarted from the next fresh sample
+    assert s["mode"] == "IDLE" and s["faults"] == [] and s["plant"]["fault_code"] == 0
+    enabled = d.ok("enable")["seq"]
+    d.wait_mode("ENABLED")
+    started = d.ok("start", TASK)
+    assert started["mode"] == "RUNNING"
+    time.sleep(started["duration"])
+    done = d.wait_mode("ENABLED", timeout=30)
+    assert done["faults"] == [] and done["plant"]["recoveries"] >= 1
+    rows = d.telemetry.until(done["seq"])
+    rows = rows[rows[:, 0] >= fault_seq]
+    assert_gap_free(rows)
+    off = rows[rows[:, 0] < enabled]
+    assert np.all(off[:, 2:4] == 0) and set(off[:, 1]) == {MODE["FAULT"], MODE["IDLE"]}
+    assert np.any(rows[:, 1] == MODE["RUNNING"]) and np.all(rows[rows[:, 0] > result["seq"], 6] == 0)
+    return int(result["seq"] - before)
+
+
+def test_can_drive_fault_mid_task_is_recovered_by_reset_without_a_restart(tmp_path):
+    """A drive fault mid-task whose cause persists: FAULT with zero torque; reset is REJECTED with
+    the drive's statusword and EMCY and changes nothing; the cause gone (`inject_fault none`), reset
+    runs the CiA 402 fault reset and enable through the cyclic RPDOs and answers IDLE; enable and a
+    task work again, in the same daemon process."""
+    d = can_daemon(tmp_path)
+    try:
+        pid = d.proc.pid
+        enable(d, task=True)
+        seq0 = d.status()["seq"]
+        first = inject(d, "drive_fault", joint=2)
+        check_fault(d, first, "PLANT_FAULT", seq0)
+        latched = d.status()
+        assert latched["plant"]["fault_code"] == CAN_FAULT_EMCY
+        reply = reset_reply(d)
+        message = reply["error"]["message"]
+        assert reply["error"]["code"] == "REJECTED" and message.startswith(
+            "'reset' refused: the cause persists: can plant: emergency on joint2 (node 2) not recovered "
+            "within 200 cycles: joint2 (node 2) still reports a fault: statusword 0x0218 (FAULT), last EMCY "
+            "Code 0x2310, Current"), reply
+        s = d.status()
+        assert s["mode"] == "FAULT" and (s["fault"]["code"], s["fault"]["seq"]) == (
+            latched["fault"]["code"], latched["fault"]["seq"])
+        assert s["plant"]["fault_code"] == CAN_FAULT_EMCY and s["plant"]["recovery_failures"] == 1
+        inject(d, "none")  # the cause is gone; the drive stays in FAULT until it gets a fault reset
+        cycles = recovered_then_runs_a_task(d, latched["fault"]["seq"],
+                                            "can plant: recovered from emergency on joint2 (node 2) in ")
+        report("can drive_fault reset -> IDLE", cycles, "recovered")
+        assert d.proc.poll() is None and d.proc.pid == pid
+    finally:
+        d.close()
+
+
+def test_can_lost_heartbeat_that_comes_back_is_recovered_by_reset(tmp_path):
+    """A drive's heartbeat lost mid-task (1 s timeout here): reset is REJECTED while it stays away;
+    once it is back, reset answers IDLE and a task runs again, without a restart."""
+    d = can_daemon(tmp_path)
+    try:
+        enable(d, task=True)
+        seq0 = d.status()["seq"]
+        first = inject(d, "heartbeat", joint=1)
+        check_fault(d, first, "PLANT_FAULT", seq0)
+        latched = d.status()
+        assert latched["plant"]["fault_code"] == CAN_FAULT_HEARTBEAT
+        reply = reset_reply(d)
+        assert reply["error"]["code"] == "REJECTED" and reply["error"]["message"].endswith(
+            "heartbeat lost on joint1 (node 1) not recovered within 200 cycles: no heartbeat from joint1 "
+            "(node 1) within 1000 ms"), reply
+        assert d.status()["mode"] == "FAULT"
+        inject(d, "none")  # the heartbeat producer runs again
+        cycles = recovered_then_runs_a_task(d, latched["fault"]["seq"],
+                                            "can plant: recovered from heartbeat lost on joint1 (node 1) in ")
+        report("can heartbeat reset -> IDLE", cycles, "recovered")
     finally:
         d.close()

@@ -147,6 +147,31 @@ def test_applied_voltage_never_exceeds_the_bus(setpoints, dq1, dq2):
         np.testing.assert_array_equal(rows[:, fs.M_VSAT1:fs.M_VSAT2 + 1] == 1.0, v == vbus)
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(-12.0, 12.0), st.floats(-12.0, 12.0)), min_size=1, max_size=5),
+       st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.sampled_from([1, -1]))
+@example([(12.0, -12.0)], 3.0, -3.0, -1)  # voltage saturated
+def test_period_means_obey_the_electrical_balance_that_gives_the_back_emf_speed(setpoints, dq1, dq2,
+                                                                                direction):
+    """What the RT side's SPEED_MISMATCH check relies on: over a period of held substep voltages the
+    R-L electrics integrate exactly to ke N DIR * (mean substep-start speed) = mean(v) - R mean(i)
+    - L (i_end - i_start) / T. Semi-implicit Euler makes the substep-start speeds sum to
+    (q_end - q_start) - h (dq_end - dq_start) over h; checked to rounding for any setpoint and speed."""
+    p = joints(P0, direction=direction)
+    rig = Rig(p, q0=(0.3, 1.0), dq0=(dq1, dq2))
+    h, T = p.timing.fpga_dt, p.timing.rt_dt
+    for i_ref in setpoints:
+        for _ in range(3):
+            q, dq, i = rig.q, rig.dq, rig.X[fs.X_I1:fs.X_I2 + 1].copy()
+            m = rig.step(i_ref)
+            mean_speed = ((rig.q - q) - h * (rig.dq - dq)) / T
+            for k, j in enumerate(p.joints):
+                emf = j.direction * j.gear_ratio * j.kt * mean_speed[k]
+                balance = m[fs.M_VMEAN1 + k] - j.resistance * m[fs.M_IMEAN1 + k] - j.inductance * (
+                    m[fs.M_I1 + k] - i[k]) / T
+                assert balance == pytest.approx(emf, abs=1e-9)
+
+
 def test_above_the_no_load_speed_the_full_bus_voltage_cannot_drive_current():
     """At 7 and 5 rad/s the back-EMF (25.8 V, 25.5 V) exceeds the bus: asking for more torque
     saturates the voltage at +24 V and the current still flows backwards (the motor brakes)."""
@@ -383,11 +408,13 @@ def test_sense_reports_the_present_state_without_advancing():
     others = np.ones(fs.M_SIZE, bool)
     others[[fs.M_COUNT1, fs.M_COUNT2, fs.M_Q1, fs.M_Q2, fs.M_DQ1, fs.M_DQ2]] = False
     np.testing.assert_array_equal(m[others], 0.0)
-    # After a period it repeats the step's sample, except what only a period has (voltage, flags, force).
+    # After a period it repeats the step's sample, except what only a period has (voltages, mean
+    # currents, flags, force).
     rig.step((1.0, 0.3), f_ext=(2.0, 1.0))
     fs.sense(rig.D, rig.X, m)
     state = np.ones(fs.M_SIZE, bool)
-    state[[fs.M_V1, fs.M_V2, fs.M_VSAT1, fs.M_VSAT2, fs.M_ISAT1, fs.M_ISAT2, fs.M_FX, fs.M_FY]] = False
+    state[[fs.M_V1, fs.M_V2, fs.M_VSAT1, fs.M_VSAT2, fs.M_ISAT1, fs.M_ISAT2, fs.M_FX, fs.M_FY, fs.M_VMEAN1,
+           fs.M_VMEAN2, fs.M_IMEAN1, fs.M_IMEAN2]] = False
     np.testing.assert_array_equal(m[state], rig.meas[state])
     assert m[fs.M_T] == pytest.approx(1e-3)
 

@@ -40,6 +40,7 @@ SUPPORTED_MODE_CST = 1 << 9  # bit of 0x6502 for mode 10
 
 # ------------------------------------------------------------------ NMT and COB-IDs
 NMT_COB_ID = 0x000
+NMT_START = 0x01  # start remote node: to OPERATIONAL
 NMT_PRE_OPERATIONAL = 0x80
 NMT_RESET_NODE = 0x81
 HB_BOOTUP = 0x00

@@ -10,7 +10,6 @@ valid keys. No I/O except reading the TOML file.
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -19,7 +18,7 @@ from typing import Any
 from can.interfaces import VALID_INTERFACES
 
 from drivers.can import cia402
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
+from rt_core.params import DEFAULT_PARAMS, ItbotParams, read_toml
 
 MAX_BUS_LOAD = 0.80
 """Largest worst-case (fully bit-stuffed) bus load accepted: the rest is left for SDO, EMCY, error
@@ -28,6 +27,10 @@ frames and retransmissions, so a disturbed frame still lands inside the cycle.""
 MAX_BUDGET_FRACTION = 0.9
 """exchange_budget_s may use at most this share of the period: the controller step and the
 telemetry need the rest of the cycle."""
+
+MIN_RECOVERY_CYCLES = 10
+"""Fewest cycles a fault recovery may be given: fault reset edges, then shutdown, switch on and
+enable, each acknowledged by a TPDO."""
 
 BITRATES = (10_000, 20_000, 50_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)  # CiA 301 rates
 INT16_MAX = 32767
@@ -243,6 +246,7 @@ class CanConfig:
     heartbeat_timeout_ms: int = 150  # we fault without a drive heartbeat for this long
     velocity_tpdo: bool = False  # second TPDO per joint with velocity actual 0x606C + mode display 0x6061
     enable_timeout_s: float = 2.0  # longest CiA 402 enable sequence in open()
+    recovery_timeout_s: float = 0.2  # longest fault recovery after a reset (counted in cycles)
     sdo_timeout_s: float = 0.3  # per SDO request during setup
     joints: tuple[JointConfig, JointConfig] = (JointConfig(node_id=1), JointConfig(node_id=2))
 
@@ -281,6 +285,7 @@ class CanConfig:
         if not isinstance(self.velocity_tpdo, bool):
             raise CanConfigError(f"velocity_tpdo = {self.velocity_tpdo!r}: must be true or false")
         put("enable_timeout_s", _number("enable_timeout_s", self.enable_timeout_s, float, 0.01, 60.0))
+        put("recovery_timeout_s", _number("recovery_timeout_s", self.recovery_timeout_s, float, 0.001, 60.0))
         put("sdo_timeout_s", _number("sdo_timeout_s", self.sdo_timeout_s, float, 0.001, 10.0))
         if not isinstance(self.joints, (tuple, list)) or len(self.joints) != 2 or \
                 not all(isinstance(j, JointConfig) for j in self.joints):
@@ -322,6 +327,14 @@ class CanConfig:
         if self.drive_consumer_ms and not self.master_heartbeat_ms:
             raise CanConfigError("drive_consumer_ms > 0 needs master_heartbeat_ms > 0 "
                                  "(the drives would fault)")
+        if self.recovery_cycles < MIN_RECOVERY_CYCLES:
+            raise CanConfigError(f"recovery_timeout_s = {self.recovery_timeout_s:g} is "
+                                 f"{self.recovery_cycles} cycles of period_s = {self.period_s:g}; the fault "
+                                 f"reset and enable sequence needs at least {MIN_RECOVERY_CYCLES}")
+        if self.drive_heartbeat_ms and self.recovery_timeout_s < 2e-3 * self.drive_heartbeat_ms:
+            raise CanConfigError(f"recovery_timeout_s = {self.recovery_timeout_s:g} must be at least twice "
+                                 f"drive_heartbeat_ms = {self.drive_heartbeat_ms} (a recovery waits for the "
+                                 "drives' heartbeats)")
         budget = self.bus_budget()
         load_nominal, load_worst = budget.load
         if load_worst > MAX_BUS_LOAD:
@@ -353,6 +366,11 @@ class CanConfig:
         return "Fits with " + " or ".join(hints) + "." if hints else ""
 
     # ---- derived
+    @property
+    def recovery_cycles(self) -> int:
+        """recovery_timeout_s in whole cycles (rounded up): the bound of a fault recovery."""
+        return math.ceil(self.recovery_timeout_s / self.period_s - 1e-9)
+
     def cycle_frames(self) -> list[tuple[str, int]]:
         """(name, data bytes) of the frames one exchange sends and expects, in order on the wire."""
         frames = [(f"RPDO{k + 1}", RPDO_BYTES) for k in range(2)] + [("SYNC", 0)]
@@ -420,13 +438,7 @@ def load_can_config(path: str | Path | None = None, params: ItbotParams | None =
     JointConfig) over the defaults for `params`; None gives the defaults."""
     if path is None:
         return default_can_config(params)
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise CanConfigError(f"cannot read CAN configuration {path}: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CanConfigError(f"CAN configuration {path} is not valid TOML: {exc}") from None
+    data = read_toml(path, "CAN configuration", CanConfigError)
     try:
         return can_config_from_dict(data, params)
     except CanConfigError as exc:

@@ -14,6 +14,14 @@ fault (statusword, EMCY, heartbeat lost or NMT state, TPDO missing N cycles, bus
 frames, send failure) is latched as a `CanFault`, reported as SENS_FAULT = FAULT_DRIVE, and from
 then on the RPDOs carry quick stop with zero torque.
 
+request_recovery() (the RT daemon's reset): no blocking call; the following exchanges carry the
+CiA 402 fault reset (a 0 -> 0x80 edge), then shutdown, switch on, enable operation, with zero torque
+(NMT start first for a drive whose heartbeat reported another NMT state). The latch clears once
+every drive reports operation enabled in a fresh TPDO, with a live operational heartbeat and no
+error frames; if that does not happen within `recovery_timeout_s` (counted in cycles) the fault
+stays latched and recovery() names what is missing. Bus-off and a drive that restarted (its SDO
+configuration is gone) are not recovered in operation: the plant must be opened again.
+
 close(): quick stop, disable voltage, NMT pre-operational, bus shut down; idempotent, registered
 with atexit, and also run when open() fails half-way.
 """
@@ -27,7 +35,7 @@ import math
 import struct
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import can
@@ -48,6 +56,9 @@ from rt_core.plant import (
     FAULT_DRIVE,
     FAULT_NONE,
     FAULT_REJECTED,
+    RECOVERY_DONE,
+    RECOVERY_FAILED,
+    RECOVERY_RUNNING,
     SENS_COUNT1,
     SENS_EFFORT1,
     SENS_EFFORT_KIND,
@@ -61,6 +72,7 @@ from rt_core.plant import (
     SENS_TRUE_Q1,
     Plant,
     PlantError,
+    Recovery,
 )
 
 log = logging.getLogger(__name__)
@@ -158,7 +170,7 @@ class CanPlant(Plant):
         self._virtual_drive = virtual_drive
         self._q0 = q0
         self.virtual_drives = None  # drivers.can.virtual_drive.VirtualDrives when virtual_drive=True
-        self.fault: CanFault | None = None  # the first fault since open / reenable (latched)
+        self.fault: CanFault | None = None  # the first fault since open / the last recovery (latched)
         self.faults: deque[CanFault] = deque(maxlen=64)  # every fault seen, newest last
         self.emcy_log: deque[tuple[int, EmcyError]] = deque(maxlen=64)  # (joint, EMCY) as received
         self.velocity_actual = np.full(2, math.nan)  # joint rad/s from 0x606C (velocity_tpdo only)
@@ -205,7 +217,18 @@ class CanPlant(Plant):
         self._t_open = 0.0
         self._t_sync = 0.0
         self._counts = dict.fromkeys(("exchanges", "fresh", "timeouts", "stale", "bad_frames", "error_frames",
-                                      "emcy", "rejected", "send_errors"), 0)
+                                      "emcy", "rejected", "send_errors", "recoveries", "recovery_failures"),
+                                     0)
+        # Recovery from a latched fault (request_recovery), and what decides whether it is possible.
+        self._nmt_start = [can.Message(arbitration_id=c4.NMT_COB_ID, data=[c4.NMT_START, j.node_id],
+                                       is_extended_id=False) for j in joints]
+        self._nmt_state = [c4.HB_OPERATIONAL] * 2  # as each drive's last heartbeat reported it
+        self._nmt_start_due = [False, False]  # a heartbeat said "not operational": NMT start in a recovery
+        self._booted = [False, False]  # a drive restarted since open(): its SDO configuration is gone
+        self._bus_off = False
+        self._recovery = Recovery()
+        self._recovery_cycles = 0
+        self._recovery_cw = [c4.CW_DISABLE_VOLTAGE] * 2
 
     # ------------------------------------------------------------------ open
     def _open(self) -> None:
@@ -363,13 +386,6 @@ class CanPlant(Plant):
         self._error_cycles = 0
         self._running = True
 
-    def reenable(self) -> None:
-        """Clear the latched fault and run the enable sequence again (fault reset edge included).
-        Blocking, outside the RT cycle; raises PlantError if a drive does not come back."""
-        self._require_open()
-        self.fault = None
-        self._enable()
-
     # ------------------------------------------------------------------ the cycle
     def _cycle(self, controlwords: list[int], permille: list[int], deadline: float) -> bool:
         """Drain, RPDOs + SYNC, wait for every TPDO slot until `deadline`; True if all arrived."""
@@ -413,6 +429,7 @@ class CanPlant(Plant):
         if msg.is_error_frame:
             self._counts["error_frames"] += 1
             if msg.arbitration_id & c4.CAN_ERR_BUSOFF:
+                self._bus_off = True
                 self._latch(CAN_FAULT_BUS_OFF, None, "the CAN controller reports bus-off")
             else:
                 self._errors_this_cycle += 1
@@ -434,7 +451,11 @@ class CanPlant(Plant):
         if k is not None:
             self._hb_seen[k] = time.perf_counter()
             state = msg.data[0] & 0x7F if msg.data else -1
+            self._nmt_state[k] = state
+            if state == c4.HB_BOOTUP:
+                self._booted[k] = True
             if state != c4.HB_OPERATIONAL:
+                self._nmt_start_due[k] = True
                 what = c4.NMT_STATE_NAMES.get(state, f"state 0x{state:02X}")
                 hint = ": the drive restarted" if state == c4.HB_BOOTUP else ""
                 self._latch(CAN_FAULT_NMT, k, f"{self._who(k)} heartbeat reports {what}{hint}")
@@ -477,9 +498,12 @@ class CanPlant(Plant):
                 else:
                     rejected = True
                     permille[k] = 0
-        else:
-            controlwords = self._cw_stop
+        else:  # latched: zero torque, quick stop or the recovery sequence
             permille[0] = permille[1] = 0
+            recovering = self._recovery.state == RECOVERY_RUNNING
+            controlwords = self._recovery_cw if recovering else self._cw_stop
+            if recovering and (self._nmt_start_due[0] or self._nmt_start_due[1]):
+                self._start_nodes()
         fresh = self._cycle(controlwords, permille, start + self._budget)
         if fresh:
             counts["fresh"] += 1
@@ -488,6 +512,8 @@ class CanPlant(Plant):
             counts["timeouts"] += 1
             sensors[SENS_FRESH] = 0.0
         self._supervise()
+        if self._recovery.state == RECOVERY_RUNNING:
+            self._recover_step()
         if rejected:
             counts["rejected"] += 1
         if self.fault is not None:
@@ -551,6 +577,127 @@ class CanPlant(Plant):
                                f"(timeout {cfg.heartbeat_timeout_ms} ms)")
                     self._latch(CAN_FAULT_HEARTBEAT, k, message)
 
+    # ------------------------------------------------------------------ recovery from a latched fault
+    def request_recovery(self) -> Recovery:
+        """Start the recovery from the latched fault (module docstring); the exchanges that follow
+        carry it out. Returns at once: RUNNING, FAILED when the fault cannot be recovered in
+        operation, or nothing to recover; while one runs, that one's progress."""
+        self._require_open()
+        fault = self.fault
+        if fault is None:
+            return Recovery()
+        if self._recovery.state == RECOVERY_RUNNING:
+            return self.recovery()
+        what = self._what(fault)
+        blocker = self._restart_required()
+        if blocker:
+            self._counts["recovery_failures"] += 1
+            self._recovery = Recovery(RECOVERY_FAILED, f"can plant: {what} cannot be recovered: {blocker}")
+            return self._recovery
+        # The drives have been sent quick stop since the latch: the next controlword follows from
+        # each drive's last statusword (FAULT -> the 0x80 edge), 0 (disable voltage) if it has none.
+        self._recovery_cw = [c4.next_controlword(self._raw[k][0], c4.CW_QUICK_STOP) if self._got[k]
+                             else c4.CW_DISABLE_VOLTAGE for k in (0, 1)]
+        self._nmt_start_due = [state != c4.HB_OPERATIONAL for state in self._nmt_state]
+        self._recovery_cycles = 0
+        self._recovery = Recovery(RECOVERY_RUNNING, f"can plant: recovering from {what}",
+                                  max_cycles=self.config.recovery_cycles)
+        return self.recovery()
+
+    def recovery(self) -> Recovery:
+        """The last recovery's outcome, or its progress (cycles so far) while it runs."""
+        if self._recovery.state != RECOVERY_RUNNING:
+            return self._recovery
+        return replace(self._recovery, cycles=self._recovery_cycles)
+
+    def _what(self, fault: CanFault) -> str:
+        return fault.name if fault.joint is None else f"{fault.name} on {self._who(fault.joint)}"
+
+    def _restart_required(self) -> str:
+        """Why the latched fault cannot be recovered in operation ("" if it can)."""
+        if self._bus_off:
+            return ("the CAN controller reported bus-off, which this plant does not recover from in "
+                    "operation; fix the bus (wiring, termination, bit rate), then restart the daemon")
+        booted = " and ".join(self._who(k) for k in (0, 1) if self._booted[k])
+        if booted:
+            return (f"{booted} restarted (boot-up) and lost the SDO configuration made at start-up; restart "
+                    "the daemon")
+        return ""
+
+    def _start_nodes(self) -> None:
+        """NMT start, once per such heartbeat, for each drive that reported a state other than
+        operational (a drive that left OPERATIONAL by itself or by another master's command)."""
+        for k in (0, 1):
+            if self._nmt_start_due[k]:
+                self._nmt_start_due[k] = False
+                try:
+                    self._bus.send(self._nmt_start[k])
+                except can.CanError as exc:
+                    self._counts["send_errors"] += 1
+                    self._latch(CAN_FAULT_BUS_ERROR, k, f"sending NMT start to {self._who(k)} failed: {exc}")
+
+    def _recover_step(self) -> None:
+        """After one exchange of the recovery: each drive's next controlword from its TPDO, then
+        done (latch cleared), failed (bound reached, or restart required) or on."""
+        self._recovery_cycles += 1
+        cycles, limit = self._recovery_cycles, self._recovery.max_cycles
+        for k in (0, 1):
+            if self._got[k]:
+                self._recovery_cw[k] = c4.next_controlword(self._raw[k][0], self._recovery_cw[k])
+        blocker = self._restart_required()
+        missing = [blocker] if blocker else self._not_recovered()
+        if not missing:
+            what = self._what(self.fault)
+            self.fault = None
+            self._missing = [0, 0]
+            self._error_cycles = 0
+            self._counts["recoveries"] += 1
+            self._recovery = Recovery(RECOVERY_DONE, f"can plant: recovered from {what} in {cycles} cycles",
+                                      cycles, limit)
+        elif blocker or cycles >= limit:
+            self._counts["recovery_failures"] += 1
+            self._recovery = Recovery(RECOVERY_FAILED, f"can plant: {self._what(self.fault)} not recovered "
+                                      f"within {cycles} cycles: {'; '.join(missing)}", cycles, limit)
+
+    def _not_recovered(self) -> list[str]:
+        """What still keeps the plant from working, per drive and for the bus ([] = recovered):
+        a fresh TPDO saying operation enabled (and CST), a live operational heartbeat, no error frames."""
+        cfg = self.config
+        now = time.perf_counter()
+        two = len(self._got) > 2
+        reasons = []
+        for k in (0, 1):
+            who = self._who(k)
+            if not (self._got[k] and (not two or self._got[2 + k])):
+                reasons.append(f"no TPDO from {who}")
+            else:
+                word = self._raw[k][0]
+                state = c4.state_of(word)
+                if word & c4.SW_FAULT:
+                    reasons.append(f"{who} still reports a fault: statusword 0x{word:04X} ({state})"
+                                   f"{self._last_emcy(k)}")
+                elif state != c4.OPERATION_ENABLED:
+                    reasons.append(f"{who} not operation enabled: statusword 0x{word:04X} ({state})")
+                elif two and self._raw[2 + k][1] != c4.MODE_CST:
+                    reasons.append(f"{who} mode display 0x6061 = {self._raw[2 + k][1]}, not 10 (CST)")
+            if cfg.drive_heartbeat_ms:
+                seen = self._hb_seen[k]
+                if not math.isfinite(seen) or now - seen > cfg.heartbeat_timeout_ms * 1e-3:
+                    reasons.append(f"no heartbeat from {who} within {cfg.heartbeat_timeout_ms} ms")
+                elif self._nmt_state[k] != c4.HB_OPERATIONAL:
+                    state = c4.NMT_STATE_NAMES.get(self._nmt_state[k], f"state 0x{self._nmt_state[k]:02X}")
+                    reasons.append(f"{who} heartbeat reports {state}")
+        if self._error_cycles:
+            reasons.append(f"error frames on the bus in each of the last {self._error_cycles} cycles")
+        return reasons
+
+    def _last_emcy(self, k: int) -> str:
+        """", last EMCY <code and class>" of joint k's newest EMCY with an error code ("" if none)."""
+        for joint, entry in reversed(self.emcy_log):
+            if joint == k and entry.code & 0xFF00:
+                return f", last EMCY {entry}"
+        return ""
+
     # ------------------------------------------------------------------ close
     def _close(self) -> None:
         try:
@@ -595,19 +742,23 @@ class CanPlant(Plant):
                 self.virtual_drives.close()
         self._heartbeat_task = self._network = self._bus = None
 
-    FAULTS = ("drive_fault", "heartbeat", "tpdo_drop", "tpdo_corrupt", "error_frames", "bus_off")
+    FAULTS = ("none", "drive_fault", "heartbeat", "tpdo_drop", "tpdo_corrupt", "error_frames", "bus_off")
 
     def inject_fault(self, fault: str, joint: int | None = None, counts: int = 0,
                      cycles: int | None = None) -> None:
         """Plant interface to the virtual drives' fault hooks (only with virtual_drive=True):
-        drive_fault (EMCY overcurrent), heartbeat (the drive stops producing it), tpdo_drop (for
-        `cycles` SYNCs, None: for good), tpdo_corrupt (wrong DLC), error_frames, bus_off."""
+        drive_fault (EMCY overcurrent whose cause persists until none: fault reset does not take),
+        heartbeat (the drive stops producing it until none), tpdo_drop (for `cycles` SYNCs, None:
+        until none), tpdo_corrupt (wrong DLC), error_frames, bus_off; none: every injected cause is
+        gone (what the plant latched stays latched until a recovery)."""
         vd = self.virtual_drives
         if vd is None:
             raise PlantError("can plant: fault injection needs the virtual drives (virtual_drive=true)")
         k = joint or 0
-        if fault == "drive_fault":
-            vd.inject_fault(k)
+        if fault == "none":
+            vd.clear_injected()
+        elif fault == "drive_fault":
+            vd.inject_fault(k, persistent=True)
         elif fault == "heartbeat":
             vd.stop_heartbeat(k)
         elif fault == "tpdo_drop":

@@ -13,7 +13,9 @@ configures by SDO (`start_thread`), then synchronously, the master calling `serv
 its SYNC (python-can's `virtual` bus lives in one process, and lockstep keeps tests deterministic
 on a loaded machine); the heartbeats are sent from there too, when due. Fault hooks
 (`inject_fault`, `stop_heartbeat`, `drop_tpdos`, `corrupt_tpdos`, `inject_error_frames`) act at
-the next SYNC.
+the next SYNC; a persistent fault survives fault reset edges until `clear_fault`, and
+`resume_heartbeat` / `clear_injected` bring back what the hooks took away, so that the master's
+recovery can be tested against a cause that persists and one that is gone.
 """
 
 from __future__ import annotations
@@ -132,6 +134,7 @@ class _Axis:
         # Hooks, applied at the next SYNC by the servicing thread.
         self.pending_fault: int | None = None
         self.fault_persists = False
+        self.heartbeat_stopped = False
         self.drop = 0  # TPDO cycles to drop (-1 = until cleared)
         self.corrupt = 0  # TPDO cycles to send truncated
         self.node.add_read_callback(self._read)
@@ -407,7 +410,26 @@ class VirtualDrives:
         self.axes[joint].fault_persists = False
 
     def stop_heartbeat(self, joint: int) -> None:
+        """`joint`'s drive stops producing its heartbeat (until `resume_heartbeat`)."""
+        self.axes[joint].heartbeat_stopped = True
         self.axes[joint].node.nmt.stop_heartbeat()
+
+    def resume_heartbeat(self, joint: int) -> None:
+        """`joint`'s heartbeat producer runs again with its 0x1017 period (the first one at once)."""
+        axis = self.axes[joint]
+        axis.heartbeat_stopped = False
+        axis.node.nmt.start_heartbeat(axis.node.sdo[c4.OD_PRODUCER_HEARTBEAT].raw)
+
+    def clear_injected(self) -> None:
+        """Every injected cause is gone on both drives: persistent faults give way to the next fault
+        reset edge, heartbeats run, TPDOs are sent whole, no more error frames. A drive in FAULT
+        stays there until the master resets it, as a real one does."""
+        for k, axis in enumerate(self.axes):
+            self.clear_fault(k)
+            axis.drop = axis.corrupt = 0
+            if axis.heartbeat_stopped:
+                self.resume_heartbeat(k)
+        self._error_frames = 0
 
     def drop_tpdos(self, joint: int, cycles: int | None = None) -> None:
         """Send no TPDO of `joint` for `cycles` SYNCs (None: until called again with 0)."""

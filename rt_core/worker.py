@@ -1,0 +1,57 @@
+"""The start/stop life cycle of a background service thread, shared by the RT tier (command server,
+telemetry publisher) and the HMI (heartbeat), so they all start, signal and join their threads alike.
+
+Standard library only: `hmi` may import it without pulling in numba, numpy or zmq.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+
+class WorkerThread:
+    """One named daemon thread running `target` until `stop()`.
+
+    `target` runs until `stopping` is set, checking it (or waiting on it) in its loop. The thread is
+    a daemon so that a stuck one never keeps the process alive; `stop()` still joins it and raises
+    if it did not finish in time, so a hung service is noticed rather than leaked. `label` names the
+    service in those errors."""
+
+    def __init__(self, target: Callable[[], None], name: str, label: str) -> None:
+        self.target = target
+        self.name = name
+        self.label = label
+        self.stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self, setup: Callable[[], None] | None = None) -> None:
+        """Refuse a second start, run `setup` in the caller's thread (so that, say, a busy port raises
+        to the caller and no thread is left behind), then start the thread."""
+        if self._thread is not None:
+            raise RuntimeError(f"{self.label} already started")
+        if setup is not None:
+            setup()
+        self.stopping.clear()
+        self._thread = threading.Thread(target=self.target, name=self.name, daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float) -> None:
+        """Set `stopping` and wait up to `timeout` s for the thread; RuntimeError if it is still alive
+        (it stays `started`, so the owner can tell). A worker never started just gets the flag set."""
+        self.stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            if self._thread.is_alive():
+                raise RuntimeError(f"{self.label} thread did not stop")
+            self._thread = None
+
+    @property
+    def started(self) -> bool:
+        """Started and not stopped since (the thread may have ended on its own)."""
+        return self._thread is not None
+
+    @property
+    def running(self) -> bool:
+        """The thread is alive right now."""
+        return self._thread is not None and self._thread.is_alive()

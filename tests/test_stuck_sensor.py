@@ -1,0 +1,150 @@
+"""SENSOR_STUCK and SPEED_MISMATCH in closed loop: the compiled cycle on the emulated robot
+(drivers.virtual, fpga_sim physics, patient model), no threads or sockets. A healthy arm with the
+strongest patient preset must trip neither; a sensor that freezes mid-move or at rest must be caught
+before the real arm is far off (the following-error limit alone let it get 0.30 rad away mid-move,
+and nothing caught it at rest: docs/RELIABILITY.md §2)."""
+
+import numpy as np
+import pytest
+
+from drivers.virtual import VirtualPlant
+from rt_core import cycle as C
+from rt_core.control import ControllerConfig
+from rt_core.params import DEFAULT_PARAMS, with_overrides
+from rt_core.protocol import MODE_ENABLED, MODE_FAULT, MODE_RUNNING
+from rt_core.safety import F_SENSOR_STUCK, F_SPEED_MISMATCH, FAULT_NAMES, SafetyConfig, fault_message
+from rt_core.tasks import build_task
+from rt_core.telemetry import T_DQREF1, T_QHAT1, T_QREF1, T_QTRUE1
+
+pytestmark = pytest.mark.slow
+
+START = (0.3324, 1.1040)  # rad: near the simple task's start point
+MOUNTINGS = {"vertical": DEFAULT_PARAMS,
+             "horizontal": with_overrides(DEFAULT_PARAMS, {"robot": {"mounting": "horizontal"}})}
+
+
+class Loop:
+    """RtBuffers + VirtualPlant exchanging once per cycle, as the daemon's loop does (without pacing)."""
+
+    def __init__(self, mounting, interaction, safety=None, resistance_scale=1.0):
+        """`resistance_scale`: the plant's motor resistances relative to the nominal ones the controller
+        and the checks use (a hot winding: copper gains 0.4 %/K)."""
+        self.params = MOUNTINGS[mounting]
+        p = self.params
+        plant_params = with_overrides(p, {"joint1": {"resistance": p.joint1.resistance * resistance_scale},
+                                          "joint2": {"resistance": p.joint2.resistance * resistance_scale}})
+        self.plant = VirtualPlant(params=plant_params, q0=START, interaction=interaction)
+        self.plant.open()
+        self.b = C.RtBuffers(self.params, ControllerConfig(), safety or SafetyConfig())
+        self.t = 0.0
+        self.rows = []
+
+    @property
+    def mode(self):
+        return int(self.b.D[C.D_MODE])
+
+    def step(self, n=1):
+        b = self.b
+        for _ in range(n):
+            self.plant.exchange(b.tau, b.sens)
+            b.cycle(self.t, 0, 1_000_000, 0)
+            b.promote()
+            self.t += self.params.timing.rt_dt
+            self.rows.append(b.row.copy())
+
+    def command(self, cmd, arg0=0.0, arg1=0.0):
+        cid = self.b.post(cmd, arg0, arg1)
+        self.step()
+        ack = self.b.ack(cid)
+        assert ack is not None and ack.ok, ack
+        return ack
+
+    def start(self, task, params=None):
+        """Enable, wait until holding, start `task` from where the estimate is; returns its table."""
+        self.step(200)
+        self.command(C.CMD_ENABLE)
+        while self.mode != MODE_ENABLED:  # a falling arm (vertical, torque off in IDLE) is stopped first
+            self.step()
+        self.step(300)
+        q = self.b.row[T_QHAT1:T_QHAT1 + 2].copy()
+        table = build_task(task, params, self.params, q).ref_array()
+        self.command(C.CMD_START, self.b.stage_task(table), 0.0)
+        return table
+
+
+def run_to_fault(loop, max_cycles):
+    """Step until FAULT (asserted within max_cycles); returns the cycles it took after the first and
+    the largest distance of the real arm from the reference until then (rad)."""
+    first = len(loop.rows)
+    for _ in range(max_cycles):
+        loop.step()
+        if loop.mode == MODE_FAULT:
+            break
+    assert loop.mode == MODE_FAULT, "no fault"
+    rows = np.array(loop.rows[first:])
+    return len(rows) - 1, np.abs(rows[:, T_QTRUE1:T_QTRUE1 + 2] - rows[:, T_QREF1:T_QREF1 + 2]).max()
+
+
+@pytest.mark.parametrize("mounting,resistance_scale", [("vertical", 1.0), ("horizontal", 1.0),
+                                                       ("vertical", 1.3), ("vertical", 0.8)])
+def test_a_healthy_arm_with_the_strongest_patient_preset_trips_neither_check(mounting, resistance_scale):
+    """Resisting bursts stall the arm for a while (the worst case for SENSOR_STUCK) and the DFK's
+    speed estimate lags them (the worst case for SPEED_MISMATCH); a winding 30 % hot or 20 % cold is
+    inside the resistance uncertainty the tolerance allows for."""
+    loop = Loop(mounting, "repetitive-task", resistance_scale=resistance_scale)
+    table = loop.start("repetitive")
+    travel = excess = 0.0
+    for _ in range(len(table) + 200):
+        loop.step()
+        D = loop.b.D
+        assert loop.mode != MODE_FAULT, fault_message(int(D[C.D_FAULT]), int(D[C.D_FAULT_JOINT]),
+                                                      D[C.D_FAULT_VALUE], D[C.D_FAULT_LIMIT])
+        travel = max(travel, D[C.D_STILL_TRAVEL], D[C.D_STILL_TRAVEL + 1])
+        excess = max(excess, D[C.D_EMF_POS:C.D_EMF_NEG + 2].max())
+    assert loop.mode == MODE_ENABLED
+    safety = SafetyConfig()
+    print(f"\n[stuck] {mounting}, R x{resistance_scale}: largest travel with an unchanged reading "
+          f"{travel:.4f} rad (limit {safety.stuck_travel}), largest back-EMF excess {excess:.4f} rad "
+          f"(limit {safety.emf_travel})")
+    assert travel < 0.8 * safety.stuck_travel  # a healthy arm stays well clear of both limits
+    assert excess < 0.8 * safety.emf_travel
+
+
+@pytest.mark.parametrize("mounting,interaction", [("horizontal", "none"), ("vertical", "repetitive-task")])
+@pytest.mark.parametrize("into_move", [0.3, 0.5, 0.7])
+def test_a_sensor_frozen_mid_move_is_caught_before_the_arm_is_far_off(mounting, interaction, into_move):
+    loop = Loop(mounting, interaction)
+    table = loop.start("simple", {"move_time": 1.0, "dwell": 0.2})
+    move_start = int(np.argmax(np.abs(table[:, [1, 4]]).max(axis=1) > 0.05))  # after the approach and dwell
+    loop.step(move_start + int(into_move / loop.params.timing.rt_dt))
+    assert loop.mode == MODE_RUNNING
+    loop.plant.inject_sensor_fault("freeze")
+    cycles, true_error = run_to_fault(loop, 200)
+    code = int(loop.b.D[C.D_FAULT])
+    assert code in (F_SENSOR_STUCK, F_SPEED_MISMATCH), FAULT_NAMES[code]
+    print(f"\n[stuck] {mounting}/{interaction} frozen {into_move} s into the move: {FAULT_NAMES[code]} after "
+          f"{cycles} cycles, real arm at most {true_error:.4f} rad from the reference")
+    assert true_error < 0.03  # the following-error limit is 0.05 rad; it alone let the arm get 0.30 rad off
+
+
+@pytest.mark.parametrize("mounting,interaction", [("horizontal", "none"), ("vertical", "none"),
+                                                  ("vertical", "repetitive-task")])
+def test_a_sensor_frozen_while_the_reference_stands_still_trips_speed_mismatch(mounting, interaction):
+    """With no reference travel SENSOR_STUCK has nothing to compare the frozen reading with, and the
+    DFK's compensation of its residual disturbance estimate moves the real arm on (with a patient
+    pushing, 1.6 rad in 0.5 s when nothing stops it). The motor's back-EMF still shows the motion."""
+    loop = Loop(mounting, interaction)
+    table = loop.start("simple", {"move_time": 1.0, "dwell": 1.0})
+    move_end = len(table) - 1 - int(np.argmax(np.abs(table[::-1, [1, 4]]).max(axis=1) > 0.05))
+    loop.step(move_end + 300)  # 0.3 s into the final 1 s dwell: the reference is still
+    assert loop.mode == MODE_RUNNING
+    first = len(loop.rows)
+    loop.plant.inject_sensor_fault("freeze")
+    cycles, true_error = run_to_fault(loop, 690)
+    rows = np.array(loop.rows[first:])
+    assert np.all(rows[:, T_DQREF1:T_DQREF1 + 2] == 0.0)  # the reference stood still throughout
+    D = loop.b.D
+    assert int(D[C.D_FAULT]) == F_SPEED_MISMATCH, FAULT_NAMES[int(D[C.D_FAULT])]
+    print(f"\n[stuck] {mounting}/{interaction} frozen in a dwell: SPEED_MISMATCH after {cycles} cycles, real "
+          f"arm at most {true_error:.4f} rad from the reference")
+    assert true_error < 0.1
