@@ -274,12 +274,18 @@ def test_drive_fault(plant):
     assert_torque_off(plant, s)
 
 
+def lose_heartbeat(p):
+    """Run a few cycles, then stop joint 1's heartbeat until the plant latches; returns the sensors."""
+    s = run(p, [0.5, 0.2], 5)
+    p.virtual_drives.stop_heartbeat(0)
+    run_until_fault(p, s)
+    return s
+
+
 def test_heartbeat_loss(channel, tmp_path):
     cfg = config_file(tmp_path, "drive_heartbeat_ms = 20\nheartbeat_timeout_ms = 60\n")
     with make(channel, config=cfg) as p:
-        s = run(p, [0.5, 0.2], 5)
-        p.virtual_drives.stop_heartbeat(0)
-        run_until_fault(p, s)
+        s = lose_heartbeat(p)
         assert (p.fault.code, p.fault.joint) == (CAN_FAULT_HEARTBEAT, 0)
         assert "no heartbeat from joint1 (node 1)" in p.fault.message
         assert_torque_off(p, s)
@@ -453,9 +459,7 @@ def test_drive_fault_recovery_frame_by_frame(plant, wire):
 def test_recovery_after_a_lost_heartbeat_comes_back(channel, tmp_path):
     cfg = config_file(tmp_path, "drive_heartbeat_ms = 20\nheartbeat_timeout_ms = 60\n")
     with make(channel, config=cfg) as p:
-        s = run(p, [0.5, 0.2], 5)
-        p.virtual_drives.stop_heartbeat(0)
-        run_until_fault(p, s)
+        s = lose_heartbeat(p)
         assert p.fault.code == CAN_FAULT_HEARTBEAT
         outcome, n, s = recover(p, s=s)
         assert outcome.state == RECOVERY_FAILED and n == p.config.recovery_cycles

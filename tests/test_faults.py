@@ -546,6 +546,18 @@ def recovered_then_runs_a_task(d, fault_seq, expected):
     return int(result["seq"] - before)
 
 
+def latch_can_fault(d, fault, joint, plant_code):
+    """Mid-task, inject a CAN `fault` on `joint`; FAULT PLANT_FAULT with the plant's `plant_code`.
+    Returns the status right after the latch."""
+    enable(d, task=True)
+    seq0 = d.status()["seq"]
+    first = inject(d, fault, joint=joint)
+    check_fault(d, first, "PLANT_FAULT", seq0)
+    latched = d.status()
+    assert latched["plant"]["fault_code"] == plant_code
+    return latched
+
+
 def test_can_drive_fault_mid_task_is_recovered_by_reset_without_a_restart(tmp_path):
     """A drive fault mid-task whose cause persists: FAULT with zero torque; reset is REJECTED with
     the drive's statusword and EMCY and changes nothing; the cause gone (`inject_fault none`), reset
@@ -554,12 +566,7 @@ def test_can_drive_fault_mid_task_is_recovered_by_reset_without_a_restart(tmp_pa
     d = can_daemon(tmp_path)
     try:
         pid = d.proc.pid
-        enable(d, task=True)
-        seq0 = d.status()["seq"]
-        first = inject(d, "drive_fault", joint=2)
-        check_fault(d, first, "PLANT_FAULT", seq0)
-        latched = d.status()
-        assert latched["plant"]["fault_code"] == CAN_FAULT_EMCY
+        latched = latch_can_fault(d, "drive_fault", 2, CAN_FAULT_EMCY)
         reply = reset_reply(d)
         message = reply["error"]["message"]
         assert reply["error"]["code"] == "REJECTED" and message.startswith(
@@ -584,12 +591,7 @@ def test_can_lost_heartbeat_that_comes_back_is_recovered_by_reset(tmp_path):
     once it is back, reset answers IDLE and a task runs again, without a restart."""
     d = can_daemon(tmp_path)
     try:
-        enable(d, task=True)
-        seq0 = d.status()["seq"]
-        first = inject(d, "heartbeat", joint=1)
-        check_fault(d, first, "PLANT_FAULT", seq0)
-        latched = d.status()
-        assert latched["plant"]["fault_code"] == CAN_FAULT_HEARTBEAT
+        latched = latch_can_fault(d, "heartbeat", 1, CAN_FAULT_HEARTBEAT)
         reply = reset_reply(d)
         assert reply["error"]["code"] == "REJECTED" and reply["error"]["message"].endswith(
             "heartbeat lost on joint1 (node 1) not recovered within 200 cycles: no heartbeat from joint1 "
