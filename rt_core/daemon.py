@@ -341,9 +341,9 @@ class RtDaemon:
         if self.quiet:
             return
         opts = ", ".join(f"{k}={v}" for k, v in _plain_options(self.plant_options).items()) or "defaults"
+        curve = f"CURVE, allowed clients in {self.curve.allowed.directory}" if self.curve else "no CURVE"
         lines = [f"plant {self.plant.kind} ({opts})",
-                 f"commands {self.server.endpoint}   telemetry {self.publisher.endpoint}   "
-                 + ("CURVE, allowed clients in " + self.curve.allowed_clients if self.curve else "no CURVE"),
+                 f"commands {self.server.endpoint}   telemetry {self.publisher.endpoint}   {curve}",
                  f"controller {self.controller.kind} ({self.controller_label}), period "
                  f"{self.params.timing.rt_dt * 1e3:g} ms"]
         for step, r in self.rt_report.items():
@@ -457,6 +457,7 @@ class RtDaemon:
                           "remaining_s": float(d[D_HB_DEADLINE] - d[D_T]) if d[D_HB_ARMED] else None},
             "loop": loop, "running": self._running,
             "lease": self.lease.snapshot(), "curve": self.curve is not None,
+            "allow_list": self.curve.allowed.snapshot() if self.curve is not None else None,
             "plant": {"kind": self.plant.kind, **self.plant.stats()},
             "commands": self.server.stats() if self.server is not None else {},
             "telemetry": self.publisher.stats() if self.publisher is not None else {},

@@ -50,11 +50,12 @@ TOO_LARGE = "TOO_LARGE"  # the request frame exceeds the size limit
 BUSY = "BUSY"  # the daemon cannot take the command now (e.g. a previous one is still pending)
 TIMEOUT = "TIMEOUT"  # the RT loop did not acknowledge the command in time
 NOT_CONTROLLER = "NOT_CONTROLLER"  # another client holds the control lease
+REVOKED = "REVOKED"  # the client's CURVE key was removed from the allow-list after it connected
 RATE_LIMITED = "RATE_LIMITED"  # the client exceeds its request rate
 INTERNAL = "INTERNAL"  # a bug on the daemon side; the server keeps serving
 ERROR_CODES = frozenset({
     BAD_MSGPACK, NOT_A_MAP, BAD_REQUEST, UNKNOWN_COMMAND, BAD_ARGS, INVALID_STATE, REJECTED, TOO_LARGE,
-    BUSY, TIMEOUT, NOT_CONTROLLER, RATE_LIMITED, INTERNAL,
+    BUSY, TIMEOUT, NOT_CONTROLLER, REVOKED, RATE_LIMITED, INTERNAL,
 })
 BAD_MESSAGE = "BAD_MESSAGE"  # client side only: a reply or telemetry message that breaks the protocol
 

@@ -3,7 +3,8 @@
 - CURVE (ZeroMQ's elliptic-curve encryption and authentication): the daemon's key pair from a
   `zmq.auth` secret certificate, an allow-list directory of client public certificates, enforced by
   a `zmq.auth.ThreadAuthenticator` on the daemon's context. Required for any non-loopback endpoint;
-  `itbot keys generate` writes the files.
+  `itbot keys generate` writes the files. `AllowList` re-reads the directory while the daemon runs,
+  so a key is revoked by removing its file: no restart with a patient attached.
 - `LeaseManager`: one controlling client at a time. While a lease is held, commands that move or
   configure the robot need its token; it ends on `release`, or when its holder sends nothing carrying
   the token for `lease_timeout` seconds (a dead or disconnected HMI: REP sockets cannot see
@@ -16,10 +17,12 @@ docs/RELIABILITY.md describes the security model; docs/PROTOCOL.md section 8 the
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import secrets
 import stat
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -33,6 +36,8 @@ from zmq.auth.thread import ThreadAuthenticator
 
 from rt_core.protocol import NOT_CONTROLLER, ProtocolError
 
+log = logging.getLogger(__name__)
+
 MAX_BUCKETS = 1024  # client identities tracked by the rate limiter; the least recently seen go first
 
 
@@ -40,13 +45,99 @@ class SecurityError(ValueError):
     """Key files that cannot be used; one line naming the file and what is wrong."""
 
 
+ALLOW_LIST_RECHECK_S = 0.5  # how often the allow-list directory is looked at again (revocation delay)
+UNREADABLE = ("unreadable",)  # the allow-list stamp while the directory cannot be listed
+
+
+def _file_stamp(entry: os.DirEntry) -> tuple[str, int, int] | None:
+    """What tells a changed certificate file: path, mtime, size (None if it vanished meanwhile)."""
+    try:
+        st = entry.stat()
+    except OSError:
+        return None
+    return entry.path, st.st_mtime_ns, st.st_size
+
+
+def _public_key(path: str) -> str | None:
+    """The z85 public key of one certificate file; None (logged) for a file that is not one, e.g.
+    half-copied, so one bad file never locks every client out."""
+    try:
+        public, _ = zmq.auth.load_certificate(path)
+        return public.decode("ascii")
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        log.warning("allow-list: skipping %s (%s)", path, exc)
+        return None
+
+
+class AllowList:
+    """The client public keys (z85 text) in the allow-list directory, kept current.
+
+    `refresh()` looks at the directory at most every `recheck_s` seconds and reloads it when any
+    `*.key` file was added, removed or changed; an unreadable or missing directory admits nobody
+    (fail closed, logged). `revocations` counts reloads that dropped a key, so holders of established
+    connections (the telemetry publisher) can tell that they must make every peer authenticate
+    again. Thread-safe: the ZAP thread, the command thread and the telemetry thread all ask it."""
+
+    def __init__(self, directory: str | Path, recheck_s: float = ALLOW_LIST_RECHECK_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.directory = str(directory)
+        self.recheck_s = recheck_s
+        self.clock = clock
+        self.keys: frozenset[str] = frozenset()
+        self.revocations = 0
+        self._stamp: tuple | None = None
+        self._next_check = -math.inf
+        self._lock = threading.Lock()
+        self.refresh(force=True)
+
+    def refresh(self, force: bool = False) -> None:
+        """Reload the directory if it changed (and the recheck interval has passed, unless `force`)."""
+        with self._lock:
+            now = self.clock()
+            if not force and now < self._next_check:
+                return
+            self._next_check = now + self.recheck_s
+            try:
+                with os.scandir(self.directory) as entries:
+                    files = sorted(filter(None, (_file_stamp(e) for e in entries if e.name.endswith(".key"))))
+            except OSError as exc:
+                if self._stamp != UNREADABLE:
+                    log.error("allow-list %s unreadable (%s): admitting no client until it is back",
+                              self.directory, exc)
+                    self._replace(frozenset(), UNREADABLE)
+                return
+            stamp = tuple(files)
+            if stamp != self._stamp:
+                self._replace(frozenset(filter(None, (_public_key(path) for path, _, _ in files))), stamp)
+
+    def _replace(self, keys: frozenset[str], stamp: tuple) -> None:
+        if self.keys - keys:
+            self.revocations += 1
+            log.warning("allow-list %s: %d key(s) revoked, %d allowed", self.directory,
+                        len(self.keys - keys), len(keys))
+        self.keys, self._stamp = keys, stamp
+
+    def permits(self, user: str | None) -> bool:
+        """Is this CURVE User-Id (the client's z85 public key) still allowed?"""
+        self.refresh()
+        return user is not None and user in self.keys
+
+    def snapshot(self) -> dict[str, int]:
+        """For status: how many keys are allowed, how many reloads revoked some."""
+        return {"keys": len(self.keys), "revocations": self.revocations}
+
+    def callback(self, domain: str, key: bytes) -> bool:
+        """The `zmq.auth` credentials-provider hook: asked at every CURVE handshake."""
+        return self.permits(key.decode("ascii"))
+
+
 @dataclass(frozen=True)
 class CurveKeys:
-    """The daemon's CURVE key pair (z85 bytes) and the allow-list directory of client public keys."""
+    """The daemon's CURVE key pair (z85 bytes) and the live allow-list of client public keys."""
 
     public: bytes
     secret: bytes
-    allowed_clients: str
+    allowed: AllowList
 
     def apply_server(self, sock: zmq.Socket) -> None:
         """Make `sock` a CURVE server (before bind)."""
@@ -77,16 +168,16 @@ def load_server_keys(secret_file: str | Path, allowed_clients: str | Path) -> Cu
     if not any(folder.glob("*.key")):
         raise SecurityError(f"allowed_clients {folder}: holds no client public key (*.key); "
                             "add one with: itbot keys generate --name CLIENT")
-    return CurveKeys(public, secret, str(folder))
+    return CurveKeys(public, secret, AllowList(folder))
 
 
 def start_authenticator(context: zmq.Context, keys: CurveKeys) -> ThreadAuthenticator:
-    """ZAP handler for `context`: CURVE clients whose public key is in the allow-list directory
-    (read once, at start). Start it before binding: a CURVE socket without a ZAP handler would admit
-    any client that knows the server's public key."""
+    """ZAP handler for `context`: CURVE clients whose public key is in the allow-list now (asked at
+    each handshake). Start it before binding: a CURVE socket without a ZAP handler would admit any
+    client that knows the server's public key."""
     auth = ThreadAuthenticator(context)
     auth.start()
-    auth.configure_curve(domain="*", location=keys.allowed_clients)
+    auth.configure_curve_callback(domain="*", credentials_provider=keys.allowed)
     return auth
 
 

@@ -4,7 +4,8 @@ The thread decodes and validates each request with `rt_core.protocol`, applies t
 (per-client rate limit, control lease: `rt_core.security`), hands valid ones to a `CommandHandler`
 (the daemon implements it) and always answers: protocol violations, refusals and handler bugs all
 become error replies, and nothing a client sends can stop the thread. With CURVE keys the socket
-admits only allow-listed clients, whose public key becomes the request's `user`.
+admits only allow-listed clients, whose public key becomes the request's `user`; a key removed from
+the allow-list later gets REVOKED for everything but the e-stop.
 The RT loop never touches this socket; the handler passes commands to it through the daemon's
 "latest command" slot.
 """
@@ -25,6 +26,7 @@ from rt_core.protocol import (
     INTERNAL,
     MAX_REQUEST_BYTES,
     RATE_LIMITED,
+    REVOKED,
     ProtocolError,
     Request,
     decode_request,
@@ -171,9 +173,13 @@ class CommandServer:
                                 "limited)")
 
     def _admit(self, request: Request) -> None:
-        """Rate limit (an e-stop never waits for anything), then the lease gate; a request carrying
-        the valid lease token renews the lease."""
+        """An e-stop never waits for anything; other requests need a key still in the allow-list
+        (CURVE: it is checked at the handshake, this catches a key revoked since), then the rate
+        limit, then the lease gate. A request carrying the valid lease token renews the lease."""
         if request.cmd != "estop":
+            if self.curve is not None and not self.curve.allowed.permits(request.user):
+                raise ProtocolError(REVOKED, f"key {str(request.user)[:12]}... is no longer in the "
+                                    f"allow-list {self.curve.allowed.directory}; only estop is accepted")
             self._throttle(request.user or f"{request.client}@{request.peer}")
         if self.lease is not None:
             if COMMANDS[request.cmd].needs_lease:

@@ -222,6 +222,8 @@ class TelemetryPublisher:
         self.status_errors = 0  # status_snapshot raised or returned something not plain
         self.subscribe_events = 0
         self.polls = 0
+        self.rebinds = 0  # the socket was rebound to force new CURVE handshakes (a key was revoked)
+        self._revocations_seen = curve.allowed.revocations if curve is not None else 0
 
     @property
     def overrun_samples(self) -> int:
@@ -234,7 +236,7 @@ class TelemetryPublisher:
                 "dropped_samples": self.dropped_samples, "overrun_samples": self.overrun_samples,
                 "status_sent": self.status_sent, "status_dropped": self.status_dropped,
                 "status_errors": self.status_errors, "subscribe_events": self.subscribe_events,
-                "polls": self.polls, "drops_counted": self.count_drops}
+                "polls": self.polls, "rebinds": self.rebinds, "drops_counted": self.count_drops}
 
     def open(self) -> None:
         """Create and bind the socket (in the caller's thread, so a busy port raises here)."""
@@ -270,6 +272,8 @@ class TelemetryPublisher:
         """Publish every new ring row (in batches of at most `max_batch`) and the status if due;
         returns the number of samples sent. Only one thread may poll (the publisher's own, once
         started)."""
+        if self.curve is not None and self._socket is not None:
+            self._reauthenticate_after_revocation()
         sock = self._socket
         if sock is None:
             raise RuntimeError("publisher not open")
@@ -297,6 +301,23 @@ class TelemetryPublisher:
             self._next_status = due if due > now else now + self.status_interval
             self._publish_status(sock, now)
         return sent
+
+    def _reauthenticate_after_revocation(self) -> None:
+        """When a key has left the allow-list, close and rebind the socket at the same endpoint: every
+        subscriber reconnects through a new CURVE handshake and the revoked one is refused. The
+        others lose what is sent meanwhile (about one reconnect interval, 0.1 s: seq gaps). A failed
+        bind raises and is retried at the next poll."""
+        allowed = self.curve.allowed
+        allowed.refresh()
+        revocations = allowed.revocations
+        if revocations == self._revocations_seen:
+            return
+        self._socket.close(linger=0)
+        self._socket, _ = bind_server_socket(self._context, zmq.XPUB, self.endpoint, self._sockopts,
+                                             self.curve)
+        self._revocations_seen = revocations
+        self.rebinds += 1
+        log.warning("telemetry socket rebound after a key revocation (rebind %d)", self.rebinds)
 
     def _drain_subscriptions(self, sock: zmq.Socket) -> None:
         """XPUB delivers (un)subscriptions as messages; read them so they never pile up."""

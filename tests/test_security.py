@@ -2,6 +2,7 @@
 key generation (docs/RELIABILITY.md, docs/PROTOCOL.md section 8)."""
 
 import os
+import shutil
 import socket
 import stat
 import subprocess
@@ -11,12 +12,19 @@ import time
 import msgpack
 import pytest
 import zmq
-from rtd import PHYSICS, Daemon, free_port
+from rtd import PHYSICS, Collector, Daemon, free_port
 
 from hmi.client import Client, DaemonError, NoDaemonError
 from rt_core.daemon_config import ConfigError, DaemonConfig, SecurityConfig, check_exposure, parse_config
-from rt_core.protocol import NOT_CONTROLLER, ProtocolError
-from rt_core.security import LeaseManager, RateLimiter, SecurityError, generate_keys, load_server_keys
+from rt_core.protocol import NOT_CONTROLLER, REVOKED, ProtocolError
+from rt_core.security import (
+    AllowList,
+    LeaseManager,
+    RateLimiter,
+    SecurityError,
+    generate_keys,
+    load_server_keys,
+)
 
 
 class Clock:
@@ -101,7 +109,40 @@ def test_key_files_are_checked(tmp_path):
     with pytest.raises(SecurityError, match="readable by others"):
         load_server_keys(secret, allowed)
     os.chmod(secret, 0o600)
-    assert load_server_keys(secret, allowed).allowed_clients == str(allowed)
+    assert load_server_keys(secret, allowed).allowed.directory == str(allowed)
+
+
+def test_allow_list_follows_its_directory(tmp_path):
+    """Keys added, removed or replaced are seen at the next recheck (not before); a file that is no
+    certificate is skipped without locking the others out; a vanished directory admits nobody."""
+    clock = Clock()
+    folder = tmp_path / "allowed"
+    folder.mkdir()
+    alice = zmq.auth.load_certificate(generate_keys(folder, "alice")[0])[0].decode()
+    bob_pub, _ = generate_keys(tmp_path, "bob")
+    bob = zmq.auth.load_certificate(bob_pub)[0].decode()
+    allowed = AllowList(folder, recheck_s=0.5, clock=clock)
+    assert allowed.permits(alice) and not allowed.permits(bob) and not allowed.permits(None)
+    shutil.copy(bob_pub, folder)
+    assert not allowed.permits(bob)  # not rechecked yet
+    clock.t = 0.5
+    assert allowed.permits(bob) and allowed.revocations == 0
+    alice_file = (folder / "alice.key").read_bytes()
+    (folder / "alice.key").unlink()
+    (folder / "junk.key").write_text("not a certificate")
+    clock.t = 1.0
+    assert not allowed.permits(alice) and allowed.permits(bob)
+    assert allowed.snapshot() == {"keys": 1, "revocations": 1}
+    bob_file = folder / "bob.key"
+    bob_file.write_bytes(alice_file)  # replaced in place: now it holds alice's key
+    os.utime(bob_file, ns=(bob_file.stat().st_atime_ns, bob_file.stat().st_mtime_ns + 10**9))  # the
+    # kernel's file clock ticks in ms: a rewrite in the same tick as the copy would look unchanged
+    clock.t = 1.5
+    assert allowed.permits(alice) and not allowed.permits(bob) and allowed.revocations == 2
+    shutil.rmtree(folder)
+    clock.t = 2.0
+    assert not allowed.permits(alice) and allowed.snapshot() == {"keys": 0, "revocations": 3}
+    assert allowed.callback("*", alice.encode()) is False  # the ZAP hook asks the same list
 
 
 def _rt(*args, timeout=60):
@@ -145,6 +186,7 @@ def keys(tmp_path_factory):
     generate_keys(k, "client")
     (k / "allowed" / "client.key").write_bytes((k / "client.key").read_bytes())
     generate_keys(k, "stranger")  # a valid key pair, not in the allow-list
+    generate_keys(k, "alice")  # allowed, then revoked, in the revocation test
     return k
 
 
@@ -154,13 +196,16 @@ def _curve_opts(keys, name):
     return curve_options(keys / "server.key", keys / f"{name}.key_secret")
 
 
+def _curve_config(keys, allowed):
+    return PHYSICS + (f'[security]\nserver_secret_key = "{keys / "server.key_secret"}"\n'
+                      f'allowed_clients = "{allowed}"\n')
+
+
 @pytest.mark.slow
 def test_curve_admits_only_allow_listed_clients(tmp_path, keys):
     """CURVE forced on for a loopback endpoint: the allowed client gets commands and telemetry; an
     unknown key and a plain client get no service at all (no reply, no telemetry)."""
-    config = PHYSICS + (f'[security]\nserver_secret_key = "{keys / "server.key_secret"}"\n'
-                        f'allowed_clients = "{keys / "allowed"}"\n')
-    d = Daemon(tmp_path, config=config, sockopts=_curve_opts(keys, "client"))
+    d = Daemon(tmp_path, config=_curve_config(keys, keys / "allowed"), sockopts=_curve_opts(keys, "client"))
     try:
         d.wait_ready()
         assert d.status()["curve"] is True
@@ -184,6 +229,70 @@ def test_curve_admits_only_allow_listed_clients(tmp_path, keys):
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and "mode" in r.stdout, r.stderr
     finally:
+        d.close()
+
+
+def _until(predicate, timeout=5.0):
+    """Seconds until `predicate()` holds (AssertionError after `timeout`)."""
+    start = time.monotonic()
+    while not predicate():
+        assert time.monotonic() - start < timeout, "condition not reached"
+        time.sleep(0.02)
+    return time.monotonic() - start
+
+
+@pytest.mark.slow
+def test_a_key_removed_from_the_allow_list_is_revoked_without_a_restart(tmp_path, keys):
+    """alice is connected (commands and telemetry) when her key file is deleted: within the recheck
+    interval her commands get REVOKED but her e-stop is obeyed, her telemetry stops (the publisher
+    rebinds, every subscriber authenticates again) while the other allowed client keeps both. Putting
+    the file back admits her again."""
+    allowed = tmp_path / "allowed"
+    allowed.mkdir()
+    for name in ("client", "alice"):
+        shutil.copy(keys / f"{name}.key", allowed)
+    d = Daemon(tmp_path, config=_curve_config(keys, allowed), sockopts=_curve_opts(keys, "client"))
+    alice_tel = Collector(d.ctx, d.tel, _curve_opts(keys, "alice"))
+    alice = d.ctx.socket(zmq.REQ)
+    for opt, value in {**_curve_opts(keys, "alice"), zmq.RCVTIMEO: 5000, zmq.LINGER: 0}.items():
+        alice.setsockopt(opt, value)
+    alice.connect(d.cmd)
+
+    def alice_call(cmd):
+        alice.send(msgpack.packb({"cmd": cmd, "client": "alice"}))
+        return msgpack.unpackb(alice.recv())
+
+    try:
+        d.wait_ready()
+        alice_tel.start()
+        alice_tel.wait_for(100)
+        assert alice_call("status")["ok"] and d.status()["allow_list"] == {"keys": 2, "revocations": 0}
+        (allowed / "alice.key").unlink()
+        delay = _until(lambda: not alice_call("status")["ok"])
+        reply = alice_call("enable")
+        assert reply["error"]["code"] == REVOKED and "allow-list" in reply["error"]["message"]
+        assert delay < 1.5, delay  # recheck interval 0.5 s
+        status = d.status()  # the other client is unaffected
+        assert status["allow_list"] == {"keys": 1, "revocations": 1} and status["mode"] == "IDLE"
+        _until(lambda: d.status()["telemetry"]["rebinds"] == 1)
+        seen = d.telemetry.rows[-1][0]
+        d.telemetry.until(seen + 500)  # the allowed subscriber reconnected and streams again
+        cut = len(alice_tel.rows)
+        time.sleep(1.0)
+        assert len(alice_tel.rows) == cut  # the revoked one gets nothing more
+        assert alice_call("estop")["ok"]
+        assert d.wait_mode("ESTOP")["estop"]["count"] == 1
+        shutil.copy(keys / "alice.key", allowed)
+        _until(lambda: alice_call("status")["ok"])
+        again = Collector(d.ctx, d.tel, _curve_opts(keys, "alice"))  # libzmq may stop retrying a
+        again.start()  # refused handshake (libzmq#3519): a re-admitted client connects anew
+        again.wait_for(500, timeout=10)
+        again.stop.set()
+        again.join(2)
+    finally:
+        alice_tel.stop.set()
+        alice_tel.join(2)
+        alice.close(0)
         d.close()
 
 

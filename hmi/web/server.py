@@ -57,8 +57,9 @@ DEG = 180.0 / math.pi
 COLUMNS = ("t", "seq", "mode", "fault", "q_ref1", "q1", "q_ref2", "q2", "err1", "err2",
            "tau1", "tau2", "fx", "fy")  # one point: angles and errors (q_ref - q) in deg, N m, N
 SIMPLE_COMMANDS = ("enable", "disable", "stop", "reset")
+# error code -> HTTP status; the others (INVALID_STATE, NOT_CONTROLLER, ...) are 409
 HTTP_STATUS = {"BAD_ARGS": 400, NO_REPLY: 503, "NO_DAEMON": 503, "TIMEOUT": 504, "INTERNAL": 502,
-               "BAD_MESSAGE": 502, "RATE_LIMITED": 429}  # others (INVALID_STATE, NOT_CONTROLLER, ...): 409
+               "BAD_MESSAGE": 502, "RATE_LIMITED": 429, "REVOKED": 403}
 Handler = Callable[[web.Request], Awaitable[web.StreamResponse]]
 
 
