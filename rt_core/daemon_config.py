@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from rt_core.control import PRESETS, ControllerConfig, ControllerConfigError, preset
+from rt_core.pacer import SWITCH_INTERVAL_S
 from rt_core.params import ItbotParams, ParamError, check_table, read_toml, with_overrides
 from rt_core.protocol import DEFAULT_COMMAND_ENDPOINT, DEFAULT_TELEMETRY_ENDPOINT, is_local_endpoint
 from rt_core.safety import SafetyConfig, SafetyConfigError, pack_limits
@@ -44,8 +45,8 @@ class DaemonConfig:
     cpu: int | None = _d(None, "int?", "pin the RT thread to this CPU", 0, 4095)
     lock_memory: bool = _d(True, "bool", "mlockall current and future pages (needs privileges)")
     spin_s: float = _d(150e-6, "float", "the pacer spins this long before each deadline (s)", 0.0, 0.9e-3)
-    switch_interval_s: float = _d(100e-6, "float", "sys.setswitchinterval: longest GIL hold of a thread (s)",
-                                  10e-6, 0.01)
+    switch_interval_s: float = _d(SWITCH_INTERVAL_S, "float",
+                                  "sys.setswitchinterval: longest GIL hold of a thread (s)", 10e-6, 0.01)
     ack_timeout_s: float = _d(0.1, "float", "longest wait for the RT loop to take a command (s)", 0.005, 5.0)
     status_interval_s: float = _d(0.1, "float", "period of the itbot/status message (s)", 0.01, 10.0)
     allow_limits_lifted: bool = _d(False, "bool", "accept tasks that leave the joint limits (simulation)")

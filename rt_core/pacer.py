@@ -33,6 +33,8 @@ import numpy as np
 
 from rt_core.jit import njit
 
+SWITCH_INTERVAL_S = 20e-6  # GIL hand-over bound in the RT process (Python's: 5 ms); see DAEMON.md sec. 8
+
 
 class Pacer:
     """Absolute-deadline pacer. `start()` once, then `wait()` at the end of every cycle.
@@ -258,7 +260,7 @@ def _libc() -> ctypes.CDLL | None:
 
 
 def configure_realtime(priority: int | None = None, cpu: int | Sequence[int] | None = None,
-                       lock_memory: bool = True, switch_interval_s: float = 100e-6,
+                       lock_memory: bool = True, switch_interval_s: float = SWITCH_INTERVAL_S,
                        timer_slack_ns: int = 1) -> dict[str, dict[str, Any]]:
     """Make the calling thread as real-time as this machine allows, and say what happened.
 
