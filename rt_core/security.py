@@ -216,6 +216,7 @@ class LeaseManager:
         self.expires = -math.inf
         self.granted = 0
         self.expired = 0
+        self.revoked = 0  # leases ended because their holder's key left the allow-list
 
     def active(self) -> bool:
         """True while a lease is held and not timed out (an expired one is dropped here)."""
@@ -266,6 +267,14 @@ class LeaseManager:
         self.expires = -math.inf
         return {"released": True, "holder": None}
 
+    def drop_unless(self, permitted: Callable[[str | None], bool]) -> None:
+        """End a lease whose holder's CURVE key is no longer `permitted` (revoked): control is free at
+        once instead of after the timeout."""
+        if self.active() and self.user is not None and not permitted(self.user):
+            self.token = self.holder = self.user = None
+            self.expires = -math.inf
+            self.revoked += 1
+
     def view(self, token: str | None, user: str | None) -> dict[str, Any]:
         """What a client may know: who holds it, whether it is theirs, time left."""
         held = self.active()
@@ -276,7 +285,8 @@ class LeaseManager:
     def snapshot(self) -> dict[str, Any]:
         """For status (any thread): the holder, never the token."""
         holder = self.holder if self.token is not None and self.clock() <= self.expires else None
-        return {"holder": holder, "timeout_s": self.timeout, "granted": self.granted, "expired": self.expired}
+        return {"holder": holder, "timeout_s": self.timeout, "granted": self.granted, "expired": self.expired,
+                "revoked": self.revoked}
 
 
 # ------------------------------------------------------------------ rate limits

@@ -175,7 +175,10 @@ class CommandServer:
     def _admit(self, request: Request) -> None:
         """An e-stop never waits for anything; other requests need a key still in the allow-list
         (CURVE: it is checked at the handshake, this catches a key revoked since), then the rate
-        limit, then the lease gate. A request carrying the valid lease token renews the lease."""
+        limit, then the lease gate (a lease held by a revoked key ends first). A request carrying the
+        valid lease token renews the lease."""
+        if self.curve is not None and self.lease is not None:
+            self.lease.drop_unless(self.curve.allowed.permits)
         if request.cmd != "estop":
             if self.curve is not None and not self.curve.allowed.permits(request.user):
                 raise ProtocolError(REVOKED, f"key {str(request.user)[:12]}... is no longer in the "

@@ -65,6 +65,14 @@ def test_lease_one_holder_renewal_expiry_release_and_key_binding():
         lease.check(keyed, "KEY-B")  # a token is bound to the CURVE key that acquired it
     assert lease.release(keyed, "KEY-A")["released"]
     assert not lease.release(None, None)["released"]
+    lease.acquire("remote", None, "KEY-A")
+    lease.drop_unless(lambda user: user == "KEY-A")  # still allowed: kept
+    assert lease.snapshot()["holder"] == "remote"
+    lease.drop_unless(lambda user: False)  # its key revoked: control is free at once
+    assert lease.snapshot()["holder"] is None and lease.snapshot()["revoked"] == 1
+    lease.acquire("local", None, None)
+    lease.drop_unless(lambda user: False)  # a lease without a CURVE key is never "revoked"
+    assert lease.snapshot()["holder"] == "local"
 
 
 def test_rate_limiter_bursts_refills_and_keeps_clients_apart():
@@ -243,10 +251,10 @@ def _until(predicate, timeout=5.0):
 
 @pytest.mark.slow
 def test_a_key_removed_from_the_allow_list_is_revoked_without_a_restart(tmp_path, keys):
-    """alice is connected (commands and telemetry) when her key file is deleted: within the recheck
-    interval her commands get REVOKED but her e-stop is obeyed, her telemetry stops (the publisher
-    rebinds, every subscriber authenticates again) while the other allowed client keeps both. Putting
-    the file back admits her again."""
+    """alice holds the lease, with commands and telemetry connected, when her key file is deleted:
+    within the recheck interval her commands get REVOKED but her e-stop is obeyed, her lease ends,
+    her telemetry stops (the publisher rebinds, every subscriber authenticates again) while the other
+    allowed client keeps both. Putting the file back admits her again."""
     allowed = tmp_path / "allowed"
     allowed.mkdir()
     for name in ("client", "alice"):
@@ -258,8 +266,8 @@ def test_a_key_removed_from_the_allow_list_is_revoked_without_a_restart(tmp_path
         alice.setsockopt(opt, value)
     alice.connect(d.cmd)
 
-    def alice_call(cmd):
-        alice.send(msgpack.packb({"cmd": cmd, "client": "alice"}))
+    def alice_call(cmd, args=None):
+        alice.send(msgpack.packb({"cmd": cmd, "client": "alice", **({"args": args} if args else {})}))
         return msgpack.unpackb(alice.recv())
 
     try:
@@ -267,13 +275,17 @@ def test_a_key_removed_from_the_allow_list_is_revoked_without_a_restart(tmp_path
         alice_tel.start()
         alice_tel.wait_for(100)
         assert alice_call("status")["ok"] and d.status()["allow_list"] == {"keys": 2, "revocations": 0}
+        assert alice_call("lease", {"action": "acquire"})["ok"]  # alice controls the robot
+        assert d.error("enable") == NOT_CONTROLLER
         (allowed / "alice.key").unlink()
         delay = _until(lambda: not alice_call("status")["ok"])
         reply = alice_call("enable")
         assert reply["error"]["code"] == REVOKED and "allow-list" in reply["error"]["message"]
         assert delay < 1.5, delay  # recheck interval 0.5 s
-        status = d.status()  # the other client is unaffected
+        status = d.status()  # the other client is unaffected, and her lease has ended at once
         assert status["allow_list"] == {"keys": 1, "revocations": 1} and status["mode"] == "IDLE"
+        assert status["lease"]["holder"] is None and status["lease"]["revoked"] == 1
+        assert d.ok("enable")["mode"] == "ENABLED"
         _until(lambda: d.status()["telemetry"]["rebinds"] == 1)
         seen = d.telemetry.rows[-1][0]
         d.telemetry.until(seen + 500)  # the allowed subscriber reconnected and streams again
