@@ -4,7 +4,8 @@
 reference of the current mode (hold, task sample, smooth stop; the estimate when torque is off) ->
 `rt_core.control.control_step` -> safety checks (`rt_core.safety`) -> mode transitions (e-stop flag,
 task / stop progress, at most one mailbox command) -> torque output (zero in the same cycle a fault or
-e-stop is latched) -> telemetry row -> `ring_write_k`. It never allocates, logs or does I/O.
+e-stop is latched; a fault of `hold_faults` instead stops smoothly and holds) -> telemetry row ->
+`ring_write_k`. It never allocates, logs or does I/O.
 
 All mutable daemon state lives in one float64 vector D (layout `D_*` below); limits in L
 (`rt_core.safety.L_*`). Commands reach the cycle through a mailbox inside D: the command thread writes
@@ -88,6 +89,7 @@ from rt_core.safety import (
     L_EMF_TRAVEL,
     L_FOLLOW,
     L_HB_TIMEOUT,
+    L_HOLD_MASK,
     L_HOLD_SPEED,
     L_INNOV,
     L_MISS_N,
@@ -188,7 +190,8 @@ D_EMF_IPREV = 82  # 2: motor current at the end of the previous period (A), for 
 D_EMF_PREV = 84  # 1 if the previous cycle delivered a fresh current sample (D_EMF_IPREV is its end value)
 D_EMF_POS = 85  # 2: CUSUM of (back-EMF speed - estimate - tolerance) dt, clipped at 0 (rad)
 D_EMF_NEG = 87  # 2: the same for the other sign
-D_SIZE = 89
+D_FAULT_HOLD = 89  # 1 while a latched fault of hold_faults keeps the torque on: its smooth stop, then holding
+D_SIZE = 90
 
 # mailbox commands, acknowledgements and rejection reasons
 CMD_ENABLE, CMD_DISABLE, CMD_START, CMD_STOP, CMD_RESET, CMD_SET_GAINS, CMD_SET_CONTROLLER = range(1, 8)
@@ -197,7 +200,7 @@ CMD_MODES = {  # where the cycle accepts each command (the protocol's expectatio
     CMD_STOP: (MODE_RUNNING, MODE_STOPPING), CMD_RESET: (MODE_FAULT, MODE_ESTOP),
     CMD_SET_GAINS: (MODE_IDLE, MODE_ENABLED, MODE_RUNNING), CMD_SET_CONTROLLER: (MODE_IDLE, MODE_ENABLED),
 }
-TORQUE_MODES = (MODE_ENABLED, MODE_RUNNING, MODE_STOPPING)  # drives on, torque commanded
+TORQUE_MODES = (MODE_ENABLED, MODE_RUNNING, MODE_STOPPING)  # torque commanded (also in a holding FAULT)
 ACK_OK, ACK_INVALID_STATE, ACK_REJECTED = 1, 2, 3
 R_NONE = 0
 R_NOT_SETTLED = 1  # enable: the estimator has not seen settle_time of data yet
@@ -316,6 +319,12 @@ def _torque_mode(mode: int) -> bool:
 
 
 @njit
+def _torque_on(D: np.ndarray, mode: int) -> bool:
+    """Torque is commanded in the torque modes and in a FAULT that holds (hold_faults)."""
+    return _torque_mode(mode) or (mode == MODE_FAULT and D[D_FAULT_HOLD] != 0.0)
+
+
+@njit
 def _init_filter(S: np.ndarray, S0: np.ndarray, z1: float, z2: float) -> None:
     """Start the estimate from a measurement: the configured prior S0, angles = z, speed and d = 0."""
     for i in range(S.shape[0]):
@@ -386,10 +395,12 @@ def _reference(D: np.ndarray, L: np.ndarray, S: np.ndarray, ref: np.ndarray, mod
         k = min(int(D[D_REF_IDX]), ref.shape[0] - 1)
         for c in range(REF_SIZE):
             D[D_REF + c] = ref[k, c]
-    elif mode == MODE_STOPPING:
+    elif mode == MODE_STOPPING or (mode == MODE_FAULT and D[D_FAULT_HOLD] != 0.0):
         t = min(D[D_STOP_K], D[D_STOP_N]) * L[L_DT]
         p1, v1, a1 = stop_sample(D, 0, t)
         p2, v2, a2 = stop_sample(D, 1, t)
+        if D[D_STOP_K] >= D[D_STOP_N]:  # the stop is over: at rest at its end point, exactly
+            v1 = a1 = v2 = a2 = 0.0
         _set_ref(D, p1, v1, a1, p2, v2, a2)
     else:  # torque off: irrelevant to the plant; the prediction keeps telemetry and errors meaningful
         _set_ref(D, S[S_X], 0.0, 0.0, S[S_X + 2], 0.0, 0.0)
@@ -523,14 +534,25 @@ def _checks(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, val
 
 
 @njit
-def _latch(D: np.ndarray, mode: int, seq: int) -> int:
-    """Keep the first fault (code, joint, value, limit, seq), count later ones; returns the mode."""
+def _latch(D: np.ndarray, L: np.ndarray, mode: int, seq: int) -> int:
+    """Keep the first fault (code, joint, value, limit, seq), count later ones; returns the mode.
+
+    A first fault whose checks are all in hold_faults, latched while torque was on, plans a smooth
+    stop from the current reference and keeps the torque on (D_FAULT_HOLD); any other fault, then or
+    later, ends the hold in the same cycle."""
     active = int(D[D_TRIP + 4])
     prev = int(D[D_ACTIVE])
     D[D_ACTIVE] = active
     if active == 0:
         return mode
+    holdable = (active & ~int(L[L_HOLD_MASK])) == 0
+    if not holdable:
+        D[D_FAULT_HOLD] = 0.0
     if D[D_FAULT] == 0.0:
+        if holdable and _torque_mode(mode):
+            D[D_FAULT_HOLD] = 1.0
+            plan_stop(D, L, D[D_REF], D[D_REF + 1], D[D_REF + 2], D[D_REF + 3], D[D_REF + 4], D[D_REF + 5])
+            D[D_STOP_K] = 0.0  # _progress advances it to the stop's first sample in this cycle
         D[D_FAULT] = D[D_TRIP]
         D[D_FAULT_JOINT] = D[D_TRIP + 1]
         D[D_FAULT_VALUE] = D[D_TRIP + 2]
@@ -562,6 +584,10 @@ def _progress(D: np.ndarray, ref: np.ndarray, L: np.ndarray, mode: int) -> int:
             return MODE_ENABLED
         plan_stop(D, L, ref[last, 0], ref[last, 1], ref[last, 2], ref[last, 3], ref[last, 4], ref[last, 5])
         return MODE_STOPPING
+    if mode == MODE_FAULT:
+        if D[D_FAULT_HOLD] != 0.0 and D[D_STOP_K] < D[D_STOP_N]:
+            D[D_STOP_K] += 1.0  # the hold's stop, then its end point for as long as the hold lasts
+        return mode
     if mode == MODE_STOPPING:
         if D[D_STOP_K] < D[D_STOP_N]:
             D[D_STOP_K] += 1.0
@@ -659,9 +685,12 @@ def _command(cmd: int, K: np.ndarray, S0: np.ndarray, out: np.ndarray, staged: n
             return _reject(D, R_LATE, 0, D[D_MISS_RUN], 0.0), mode
         for i in range(D_FAULT, D_FAULTS_TOTAL):  # the fault record and edge detector
             D[i] = 0.0
-        D[D_EST_INIT] = 0.0  # the filter restarts from the next fresh measurement
         D[D_TASK] = D[D_LIFTED] = 0.0
         D[D_SAT_RUN] = D[D_SAT_RUN + 1] = 0.0
+        if D[D_FAULT_HOLD] != 0.0:  # keep holding: finish the stop, then ENABLED at its end point
+            D[D_FAULT_HOLD] = 0.0  # (a held fault never doubts the estimate: the filter runs on)
+            return ACK_OK, MODE_STOPPING
+        D[D_EST_INIT] = 0.0  # the filter restarts from the next fresh measurement
         return ACK_OK, MODE_IDLE
     if cmd == CMD_SET_GAINS or cmd == CMD_SET_CONTROLLER:
         allowed = mode == MODE_IDLE or mode == MODE_ENABLED or (cmd == CMD_SET_GAINS and mode == MODE_RUNNING)
@@ -731,13 +760,13 @@ def rt_cycle(sens: np.ndarray, K: np.ndarray, S: np.ndarray, S0: np.ndarray, out
     for the next exchange; D, S, K, S0 (commands), the telemetry ring."""
     seq = int(D[D_SEQ])
     mode = int(D[D_MODE])
-    torque_on = _torque_mode(mode)
+    torque_on = _torque_on(D, mode)
     valid = _sense(sens, S, S0, D, L)
     _ramp_gains(K, D)
     _reference(D, L, S, ref, mode)
     control_step(K, S, D[D_Z:D_Z + 2], D[D_DQM:D_DQM + 2], D[D_REF:D_REF + REF_SIZE], torque_on, out)
     _checks(sens, D, L, out, valid, torque_on, t, late_ns)
-    mode = _latch(D, mode, seq)
+    mode = _latch(D, L, mode, seq)
     mode = _progress(D, ref, L, mode)
     cmd = int(D[D_CMD])
     if cmd != 0:
@@ -754,8 +783,9 @@ def rt_cycle(sens: np.ndarray, K: np.ndarray, S: np.ndarray, S0: np.ndarray, out
         D[D_ESTOP_SEQ] = seq
         D[D_ESTOP_COUNT] += 1.0
         D[D_TASK] = 0.0
+        D[D_FAULT_HOLD] = 0.0  # an e-stop is always Category 0, a hold included
         mode = MODE_ESTOP
-    on = torque_on and _torque_mode(mode)
+    on = torque_on and _torque_on(D, mode)
     tau[0] = out[O_TAU] if on else 0.0
     tau[1] = out[O_TAU + 1] if on else 0.0
     _telemetry(sens, K, out, D, tau, row, t, mode, on, late_ns, period_ns, exec_ns)

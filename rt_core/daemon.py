@@ -65,6 +65,7 @@ from rt_core.cycle import (
     D_ESTOP_REQ,
     D_ESTOP_SEQ,
     D_FAULT,
+    D_FAULT_HOLD,
     D_FAULT_JOINT,
     D_FAULT_LATER,
     D_FAULT_LIMIT,
@@ -437,7 +438,7 @@ class RtDaemon:
             fault = {"code": FAULT_NAMES[code], "joint": int(d[D_FAULT_JOINT]),
                      "value": float(d[D_FAULT_VALUE]), "limit": float(d[D_FAULT_LIMIT]),
                      "seq": int(d[D_FAULT_SEQ]), "later": int(d[D_FAULT_LATER]),
-                     "message": self.fault_text(d)}
+                     "holding": bool(d[D_FAULT_HOLD]), "message": self.fault_text(d)}
         K = self.buffers.K
         L = self.buffers.L
         active = self.buffers.active[1]

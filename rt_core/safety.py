@@ -47,7 +47,13 @@ FAULT_NAMES = ("NONE", "PLANT_FAULT", "PLANT_SILENT", "SENSOR_INVALID", "ESTIMAT
 FAULT_CODES = {name: code for code, name in enumerate(FAULT_NAMES)}
 TORQUE_CHECKS = frozenset({F_DEADLINE, F_JOINT_LIMIT, F_VELOCITY, F_FOLLOWING, F_SATURATION, F_SENSOR_STUCK,
                            F_SPEED_MISMATCH})
-"""Checks that only run while torque is on (ENABLED, RUNNING, STOPPING); the others always run."""
+"""Checks that only run while torque is on (ENABLED, RUNNING, STOPPING, a holding FAULT); the others
+always run."""
+HOLDABLE = frozenset({F_HEARTBEAT, F_FOLLOWING})
+"""Faults that `hold_faults` may turn into a controlled stop and hold instead of torque off: when they
+trip, the sensors, the estimate and the drives are still trustworthy (the HMI died; the arm was pushed
+off its path), so the controller can stop the arm smoothly and keep it there. Any other fault, during
+the hold too, still removes the torque in its cycle."""
 
 FAULT_MEANINGS = {
     F_PLANT_FAULT: "the plant reports a fault: SENS_FAULT != 0 (setpoint rejected, drive, sensor) or a "
@@ -97,7 +103,8 @@ L_EMF_K = 28  # 2: back-EMF volts per joint rad/s, DIR N ke
 L_EMF_TOL = 30  # speed difference always tolerated (rad/s, joint)
 L_EMF_RUNC = 31  # relative uncertainty of the resistance: tolerance grows by RUNC R |i| / (N ke)
 L_EMF_TRAVEL = 32  # CUSUM of the speed difference beyond tolerance (rad) that trips SPEED_MISMATCH
-L_SIZE = 33
+L_HOLD_MASK = 33  # bitmask (1 << code) of the faults answered by a stop and hold (hold_faults)
+L_SIZE = 34
 
 
 STUCK_MIN_COUNTS = 4  # stuck_travel below this many counts would trip on a healthy arm tracking slowly
@@ -146,9 +153,15 @@ class SafetyConfig:
                                            "resistance (copper: +0.4 %/K): widens the tolerance with current")
     emf_travel: float = _f(0.015, "rad", 0.001, 1.0, "distance the back-EMF speed may run ahead of the "
                            "estimate beyond the tolerance (a CUSUM)")
+    hold_faults: tuple[str, ...] = field(default=(), metadata={
+        "unit": "fault names", "doc": "faults answered by a smooth stop and hold (torque kept) instead of "
+        "torque off; only " + ", ".join(FAULT_NAMES[c] for c in sorted(HOLDABLE)) + "; default none"})
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "hold_faults", _check_hold_faults(self.hold_faults))
         for f in fields(self):
+            if f.name == "hold_faults":
+                continue
             value = getattr(self, f.name)
             m = f.metadata
             where = f"[safety] {f.name} = {value!r}"
@@ -174,6 +187,21 @@ class SafetyConfig:
             if key not in valid:
                 raise SafetyConfigError(f"unknown key [safety] {key}; valid: {', '.join(sorted(valid))}")
         return cls(**values)
+
+
+def _check_hold_faults(value: Any) -> tuple[str, ...]:
+    """hold_faults as a sorted tuple of distinct fault names, each one of HOLDABLE."""
+    where = f"[safety] hold_faults = {value!r}"
+    holdable = ", ".join(FAULT_NAMES[c] for c in sorted(HOLDABLE))
+    if isinstance(value, str) or not isinstance(value, (list, tuple)):
+        raise SafetyConfigError(f"{where}: must be a list of fault names (of {holdable})")
+    for name in value:
+        if not isinstance(name, str) or name not in FAULT_CODES or name == "NONE":
+            raise SafetyConfigError(f"{where}: {name!r} is no fault name; holdable: {holdable}")
+        if FAULT_CODES[name] not in HOLDABLE:
+            raise SafetyConfigError(f"{where}: {name!r} cannot be held; only {holdable} can (any other fault "
+                                    "means the sensors, the estimate or the drives cannot be trusted)")
+    return tuple(sorted(set(value)))
 
 
 def pack_limits(safety: SafetyConfig, params: ItbotParams) -> np.ndarray:
@@ -214,6 +242,7 @@ def pack_limits(safety: SafetyConfig, params: ItbotParams) -> np.ndarray:
     L[L_EMF_TOL] = safety.emf_speed_tolerance
     L[L_EMF_RUNC] = safety.emf_resistance_uncertainty
     L[L_EMF_TRAVEL] = safety.emf_travel
+    L[L_HOLD_MASK] = sum(1 << FAULT_CODES[name] for name in safety.hold_faults)
     return L
 
 

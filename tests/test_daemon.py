@@ -8,13 +8,15 @@ those checks are tested exactly in tests/test_cycle.py. The helpers live in test
 
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -226,6 +228,22 @@ def test_bad_configuration_exits_2_with_one_line_and_binds_nothing(tmp_path, con
     assert r.returncode == 2 and text in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     with socket.socket() as s:
         s.bind(("127.0.0.1", port))  # nothing was bound
+
+
+def test_daemon_md_lists_every_safety_key_with_its_default():
+    """The [safety] table of docs/DAEMON.md is what users tune from: every SafetyConfig field, with
+    the default the code really has."""
+    text = (Path(__file__).parents[1] / "docs" / "DAEMON.md").read_text()
+    section = text[text.index("**`[safety]`**"):text.index("**`[controller]`**")]
+    rows = {name: value.strip() for name, value in re.findall(r"^\| `(\w+)` \| ([^|]+) \|", section, re.M)}
+    defaults = SafetyConfig()
+    assert set(rows) == {f.name for f in fields(SafetyConfig)}
+    for name, documented in rows.items():
+        default = getattr(defaults, name)
+        if isinstance(default, tuple):
+            assert documented == f"`{list(default)}`", name
+        else:
+            assert float(documented) == default, name
 
 
 def test_bad_configuration_starts_no_child_process(tmp_path):

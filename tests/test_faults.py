@@ -319,6 +319,41 @@ def test_hmi_killed_while_holding_the_lease_trips_the_deadman_and_frees_the_leas
         hmi.wait()
 
 
+def test_a_lost_heartbeat_mid_move_on_the_vertical_arm_stops_and_holds_with_hold_faults(tmp_path):
+    """`[safety] hold_faults = ["HEARTBEAT_LOST"]` through the daemon: the deadman trips mid-move, the
+    mode is FAULT (latched, status says holding) with the torque on, the arm stops smoothly and stays
+    where it stopped; reset continues into ENABLED at the same place. Vertical mounting: without the
+    setting the arm would fall (tests/test_fault_hold.py measures both)."""
+    hold = 'hold_faults = ["HEARTBEAT_LOST"]'
+    config = FAULT_CONFIG.replace(PHYSICS, "").format(silence=SILENCE, safety=hold)
+    d = Daemon(tmp_path, config=config)
+    try:
+        d.wait_ready()
+        seq0 = d.status()["seq"]
+        enable(d, task=True)
+        time.sleep(0.6)  # the deadman trips 0.5 s after arming: in the task's move (from ~1.1 s)
+        d.ok("heartbeat", {"deadman": "arm"})
+        s = d.wait_mode("FAULT", timeout=10)
+        assert s["fault"]["code"] == "HEARTBEAT_LOST" and s["fault"]["holding"] is True
+        fault_seq = s["fault"]["seq"]
+        rows = d.telemetry.until(fault_seq + 1500)
+        rows = rows[rows[:, 0] >= seq0]
+        assert rows[0, 0] == seq0 and np.all(np.diff(rows[:, 0]) == 1)
+        held = rows[(rows[:, 0] >= fault_seq) & (rows[:, 0] <= fault_seq + 1500)]
+        assert np.all(held[:, 1] == MODE["FAULT"]) and np.all(np.abs(held[:, 2:4]).max(axis=1) > 0)
+        error = np.abs(held[:, 4:6]).max()  # real arm against the reference: the stop, then the hold
+        print(f"\n[fault] heartbeat lost mid-move, held: |q_true - q_ref| at most {error:.4f} rad over 1.5 s")
+        assert error < 0.01
+        assert d.status()["mode"] == "FAULT" and d.status()["fault"]["holding"]
+        reply = d.call("reset")
+        assert reply["ok"] and reply["result"]["mode"] in ("STOPPING", "ENABLED"), reply
+        s = d.wait_mode("ENABLED")
+        assert s["fault"] is None
+        d.ok("disable")
+    finally:
+        d.close()
+
+
 LAUNCHER = textwrap.dedent("""
     import sys, time
     from hmi.launch import DaemonProcess

@@ -1,0 +1,156 @@
+"""`[safety] hold_faults`: a lost HMI heartbeat or a following error answered by a smooth stop and
+hold instead of torque off. On the vertically mounted arm torque off lets it fall with the patient's
+forearm on the handle (docs/STATE_MACHINE.md section 6); when the sensors, the estimate and the
+drives are still good, holding is the safer answer. Any other fault, or an e-stop, still removes the
+torque in its cycle."""
+
+import numpy as np
+import pytest
+from closed_loop import Loop
+
+from rt_core import cycle as C
+from rt_core.daemon_config import ConfigError, parse_config
+from rt_core.params import DEFAULT_PARAMS
+from rt_core.protocol import MODE_ENABLED, MODE_ESTOP, MODE_FAULT, MODE_STOPPING
+from rt_core.safety import (
+    F_FOLLOWING,
+    F_HEARTBEAT,
+    F_SENSOR_INVALID,
+    L_HOLD_MASK,
+    SafetyConfig,
+    SafetyConfigError,
+    pack_limits,
+)
+from rt_core.telemetry import T_DDQREF1, T_DQREF1, T_MODE, T_QREF1, T_QTRUE1, T_TAU1
+
+HOLD_HEARTBEAT = SafetyConfig(hold_faults=("HEARTBEAT_LOST",))
+
+
+def test_hold_faults_accepts_only_faults_that_leave_the_robot_trustworthy():
+    assert SafetyConfig().hold_faults == ()
+    both = SafetyConfig(hold_faults=["HEARTBEAT_LOST", "FOLLOWING_ERROR", "HEARTBEAT_LOST"])
+    assert both.hold_faults == ("FOLLOWING_ERROR", "HEARTBEAT_LOST")
+    assert pack_limits(both, DEFAULT_PARAMS)[L_HOLD_MASK] == (1 << F_HEARTBEAT) | (1 << F_FOLLOWING)
+    assert pack_limits(SafetyConfig(), DEFAULT_PARAMS)[L_HOLD_MASK] == 0
+    for bad, message in ((["PLANT_FAULT"], "cannot be held"), (["SENSOR_STUCK"], "cannot be held"),
+                         (["NOPE"], "no fault name"), (["NONE"], "no fault name"), ([7], "no fault name"),
+                         ("HEARTBEAT_LOST", "a list")):
+        with pytest.raises(SafetyConfigError, match=message):
+            SafetyConfig(hold_faults=bad)
+    with pytest.raises(ConfigError, match="hold_faults.*cannot be held"):
+        parse_config({"safety": {"hold_faults": ["DEADLINE_MISSED"]}})
+
+
+def lose_heartbeat(loop, after_s=0.02):
+    """What `heartbeat {deadman: arm}` does, followed by silence: the deadman trips after `after_s`."""
+    loop.b.D[C.D_HB_DEADLINE] = loop.t + after_s
+    loop.b.D[C.D_HB_ARMED] = 1.0
+
+
+def run_until(loop, mode, max_cycles):
+    for _ in range(max_cycles):
+        loop.step()
+        if loop.mode == mode:
+            return
+    raise AssertionError(f"mode {loop.mode}, not {mode}, after {max_cycles} cycles")
+
+
+def into_move(loop, seconds=0.4):
+    """Start the simple task and step `seconds` into its move (the arm moving fast)."""
+    table = loop.start("simple", {"move_time": 1.0, "dwell": 0.2})
+    loop.step(int(np.argmax(np.abs(table[:, [1, 4]]).max(axis=1) > 0.05)) + int(seconds / 0.001))
+
+
+@pytest.mark.slow
+def test_a_lost_heartbeat_mid_move_stops_the_vertical_arm_smoothly_and_holds_it():
+    """With hold_faults the arm decelerates within the stop limit, stays put for 2 s with the torque on
+    and the fault latched, and a reset continues into ENABLED at the same place. Without, the same
+    fault drops the torque and the arm falls."""
+    falls = Loop("vertical", "none")
+    into_move(falls)
+    lose_heartbeat(falls)
+    run_until(falls, MODE_FAULT, 100)
+    latched = len(falls.rows) - 1
+    falls.step(500)
+    rows = np.array(falls.rows)
+    assert np.all(rows[latched:, T_TAU1:T_TAU1 + 2] == 0.0)
+    fall = np.abs(rows[-1, T_QTRUE1:T_QTRUE1 + 2] - rows[latched, T_QTRUE1:T_QTRUE1 + 2]).max()
+
+    loop = Loop("vertical", "none", safety=HOLD_HEARTBEAT)
+    into_move(loop)
+    lose_heartbeat(loop)
+    run_until(loop, MODE_FAULT, 100)
+    D = loop.b.D
+    assert int(D[C.D_FAULT]) == F_HEARTBEAT and D[C.D_FAULT_HOLD] == 1.0
+    latched = len(loop.rows) - 1
+    speed_at_fault = np.abs(loop.rows[latched][T_DQREF1:T_DQREF1 + 2]).max()
+    loop.step(2000)
+    rows = np.array(loop.rows[latched:])
+    assert np.all(rows[:, T_MODE] == MODE_FAULT)
+    assert np.all(np.abs(rows[:, T_TAU1:T_TAU1 + 2]).max(axis=1) > 0.0)  # torque on from the latch on
+    decel = np.abs(rows[:, T_DDQREF1:T_DDQREF1 + 2]).max()
+    stop_cycles = int(D[C.D_STOP_N])
+    assert speed_at_fault > 0.2 and decel <= SafetyConfig().stop_deceleration * 1.001
+    assert np.all(rows[stop_cycles + 1:, T_DQREF1:T_DQREF1 + 2] == 0.0)  # then the reference stands
+    error = np.abs(rows[:, T_QTRUE1:T_QTRUE1 + 2] - rows[:, T_QREF1:T_QREF1 + 2]).max()
+    drift = np.ptp(rows[-1000:, T_QTRUE1:T_QTRUE1 + 2], axis=0).max()
+    print(f"\n[hold] heartbeat lost at {speed_at_fault:.2f} rad/s: stop in {stop_cycles} cycles, peak "
+          f"decel {decel:.2f} rad/s^2, arm at most {error:.4f} rad off the reference, drift in the last "
+          f"1 s {drift:.5f} rad; without the hold it fell {fall:.2f} rad in 0.5 s")
+    assert error < 0.01 and drift < 0.001 and fall > 0.1
+
+    end = rows[-1, T_QREF1:T_QREF1 + 2].copy()
+    loop.command(C.CMD_RESET)
+    assert loop.mode == MODE_STOPPING and D[C.D_FAULT] == 0.0 and D[C.D_FAULT_HOLD] == 0.0
+    loop.step(2)
+    assert loop.mode == MODE_ENABLED and np.array_equal(D[C.D_HOLD:C.D_HOLD + 2], end)
+    loop.step(500)
+    assert np.abs(np.array(loop.rows[-500:])[:, T_QTRUE1:T_QTRUE1 + 2] - end).max() < 0.005
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("event", ["sensor_nan", "estop"])
+def test_any_other_fault_or_an_estop_during_a_hold_removes_the_torque_in_its_cycle(event):
+    loop = Loop("vertical", "none", safety=HOLD_HEARTBEAT)
+    into_move(loop)
+    lose_heartbeat(loop)
+    run_until(loop, MODE_FAULT, 100)
+    loop.step(300)
+    assert loop.b.D[C.D_FAULT_HOLD] == 1.0 and np.abs(loop.b.tau).max() > 0.0
+    if event == "sensor_nan":
+        loop.plant.inject_sensor_fault("nan")
+        loop.step()  # the next exchange delivers it
+        D = loop.b.D
+        assert int(D[C.D_FAULT]) == F_HEARTBEAT and int(D[C.D_FAULT_SEEN]) >> F_SENSOR_INVALID & 1
+        assert loop.mode == MODE_FAULT
+    else:
+        loop.b.D[C.D_ESTOP_REQ] = 1.0
+        loop.step()
+        assert loop.mode == MODE_ESTOP
+    last = loop.rows[-1]
+    assert loop.b.D[C.D_FAULT_HOLD] == 0.0 and np.all(loop.b.tau == 0.0)
+    assert np.all(last[T_TAU1:T_TAU1 + 2] == 0.0)  # in the very cycle the event arrived
+    assert np.abs(loop.rows[-2][T_TAU1:T_TAU1 + 2]).max() > 0.0  # and not before
+
+
+@pytest.mark.slow
+def test_a_following_error_is_held_while_it_lasts_and_reset_once_it_is_gone():
+    """A following-error limit below the tracking error of a fast move (a patient pulling, in
+    effect): the hold keeps the torque on while the error stays above the limit (the same fault,
+    still holdable); once it has gone, reset continues into ENABLED."""
+    safety = SafetyConfig(hold_faults=("FOLLOWING_ERROR",), following_error=0.001)
+    loop = Loop("horizontal", "none", safety=safety)
+    into_move(loop, 0.0)
+    run_until(loop, MODE_FAULT, 1000)
+    D = loop.b.D
+    assert int(D[C.D_FAULT]) == F_FOLLOWING and D[C.D_FAULT_HOLD] == 1.0
+    tripping = 0
+    for _ in range(1000):
+        loop.step()
+        assert loop.mode == MODE_FAULT and np.abs(loop.b.tau).max() > 0.0  # held throughout
+        tripping += int(D[C.D_ACTIVE]) == 1 << F_FOLLOWING
+    print(f"\n[hold] following error held; it went on tripping in {tripping} cycles of the hold")
+    assert tripping > 0 and D[C.D_FAULT_HOLD] == 1.0 and int(D[C.D_ACTIVE]) == 0
+    loop.command(C.CMD_RESET)
+    loop.step(int(D[C.D_STOP_N]) + 2)
+    assert loop.mode == MODE_ENABLED
