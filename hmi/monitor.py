@@ -111,7 +111,10 @@ def render(view: MonitorView, width: int = 80) -> list[tuple[str, str]]:
     fault_text = ", ".join(map(str, faults)) if faults else (f"code {fault_code}" if fault_code else "none")
     lines.append((f"task {task:<16} controller {st.get('controller', '-')!s:<8} faults {fault_text}"[:width],
                   mode_style))
-    detail = (st.get("fault") or {}).get("message") if isinstance(st.get("fault"), dict) else None
+    fault = st.get("fault") if isinstance(st.get("fault"), dict) else {}
+    detail = fault.get("message")
+    if detail and fault.get("holding"):
+        detail += " [HOLDING, torque on]"
     lines.append(((f"fault: {detail}" if detail else "-" * width)[:width], "alarm" if detail else ""))
     lines.append((f"{'joint':<8}{'ref deg':>10}{'actual':>10}{'err deg':>10}{'tau N m':>10}"
                   f"{'i_ref A':>10}{'i_meas A':>10}", "title"))

@@ -215,3 +215,15 @@ def test_render_fits_80x24_and_shows_errors_in_deg_and_mm():
     assert "     2.000" in next(t for t, _ in lines if t.startswith("x "))  # x error, mm
     assert lines[1][1] == "alarm" and lines[-1][0] == ""
     assert render(MonitorView("x"), width=20)  # a tiny terminal clips, never crashes
+
+
+def test_render_says_when_a_fault_holds_the_arm_with_torque_on():
+    fault = {"code": "HEARTBEAT_LOST", "message": "HEARTBEAT_LOST: no heartbeat for 0.501 s", "holding": True}
+    status = {"mode": "FAULT", "faults": ["HEARTBEAT_LOST"], "fault": fault}
+    def text(status):
+        return "\n".join(t for t, _ in render(MonitorView("x", status=status), width=100))
+
+    held = text(status)
+    assert "fault: HEARTBEAT_LOST: no heartbeat for 0.501 s [HOLDING, torque on]" in held
+    dropped = text({**status, "fault": {**fault, "holding": False}})
+    assert "HEARTBEAT_LOST: no heartbeat" in dropped and "HOLDING" not in dropped

@@ -186,7 +186,9 @@
     $("banner-fault").hidden = !live || !(fault || estopped);
     if (fault) {
       setText("fault-code", `FAULT ${fault.code}`);
-      setText("fault-message", `${fault.message || ""} (reset once the cause is gone)`);
+      setText("fault-message", fault.holding
+        ? `${fault.message || ""}; HOLDING with torque on (hold_faults): Reset continues holding, E-STOP drops the arm`
+        : `${fault.message || ""} (reset once the cause is gone)`);
     } else if (estopped) {
       setText("fault-code", "E-STOP ACTIVE");
       setText("fault-message", `${(st.estop && st.estop.reason) || ""}; torque off until Reset`);
