@@ -4,14 +4,21 @@ forearm on the handle (docs/STATE_MACHINE.md section 6); when the sensors, the e
 drives are still good, holding is the safer answer. Any other fault, or an e-stop, still removes the
 torque in its cycle."""
 
+import math
+
 import numpy as np
 import pytest
 from closed_loop import Loop
+from hypothesis import event as note
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_cycle import LOOSE, Harness
 
 from rt_core import cycle as C
 from rt_core.daemon_config import ConfigError, parse_config
 from rt_core.params import DEFAULT_PARAMS
-from rt_core.protocol import MODE_ENABLED, MODE_ESTOP, MODE_FAULT, MODE_STOPPING
+from rt_core.plant import SENS_FAULT, SENS_Q1
+from rt_core.protocol import MODE_ENABLED, MODE_ESTOP, MODE_FAULT, MODE_IDLE, MODE_NAMES, MODE_STOPPING
 from rt_core.safety import (
     F_FOLLOWING,
     F_HEARTBEAT,
@@ -154,3 +161,57 @@ def test_a_following_error_is_held_while_it_lasts_and_reset_once_it_is_gone():
     loop.command(C.CMD_RESET)
     loop.step(int(D[C.D_STOP_N]) + 2)
     assert loop.mode == MODE_ENABLED
+
+
+EVENT_NAMES = ["deadman", "plant_fault", "sensor_nan", "estop", "reset", "enable"]
+EVENTS = st.lists(st.tuples(st.sampled_from(EVENT_NAMES), st.integers(0, 40)), min_size=1, max_size=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(events=EVENTS)
+def test_whatever_happens_a_hold_keeps_torque_only_for_held_faults_and_no_fault_or_estop_is_lost(events):
+    """Random sequences of deadman expiries, plant faults, NaN readings, e-stops, resets and enables on
+    the synthetic arm, with hold_faults = HEARTBEAT_LOST. After every cycle: no torque in IDLE or
+    ESTOP; torque in FAULT only while holding, and holding only while every code seen since the latch
+    is held; once anything else was seen, no torque until an accepted reset; the fault record and an
+    e-stop survive everything but an accepted reset."""
+    h = Harness(SafetyConfig(**LOOSE, hold_faults=("HEARTBEAT_LOST",))).enabled()
+    D = h.D
+    held = 1 << F_HEARTBEAT
+    dropped = False  # a fault other than a held one was seen since the last accepted reset
+    for event, cycles in events:
+        reset_ok = False
+        if event == "deadman":
+            D[C.D_HB_DEADLINE], D[C.D_HB_ARMED] = h.t - 1e-3, 1.0
+        elif event == "plant_fault":
+            h.override[SENS_FAULT] = 2.0
+        elif event == "sensor_nan":
+            h.override[SENS_Q1] = math.nan
+        elif event == "estop":
+            D[C.D_ESTOP_REQ] = 1.0
+        elif event in ("reset", "enable"):
+            cid = h.b.post(C.CMD_RESET if event == "reset" else C.CMD_ENABLE)
+        for k in range(cycles + 1):
+            record, estop_req = D[C.D_FAULT], D[C.D_ESTOP_REQ]
+            h.step()
+            if k == 0 and event in ("reset", "enable"):
+                ack = h.b.ack(cid)
+                reset_ok = event == "reset" and ack is not None and ack.ok
+            h.override.clear()  # a plant fault or a NaN reading lasts one cycle
+            mode, tau = h.mode, h.b.tau
+            seen = int(D[C.D_FAULT_SEEN])
+            if reset_ok and k == 0:
+                note(f"reset to {MODE_NAMES[mode]}")
+                dropped = False
+                assert D[C.D_FAULT] == 0.0
+                assert mode == MODE_IDLE or (mode == MODE_STOPPING and np.any(tau != 0.0))  # a hold goes on
+            elif record:
+                assert D[C.D_FAULT] == record  # the first fault is kept until an accepted reset
+            if estop_req:
+                assert mode == MODE_ESTOP and np.all(tau == 0.0)
+            dropped = dropped or bool(seen & ~held) or mode == MODE_ESTOP
+            if mode in (MODE_IDLE, MODE_ESTOP) or (mode == MODE_FAULT and dropped):
+                assert np.all(tau == 0.0), (event, k, mode, seen)
+            if mode == MODE_FAULT and np.any(tau != 0.0):
+                note("held")
+                assert D[C.D_FAULT_HOLD] == 1.0 and int(D[C.D_FAULT]) == F_HEARTBEAT and not seen & ~held
