@@ -27,7 +27,7 @@ from rtd import FPGA_SAFETY, MODE, PHYSICS, START, TASK, Daemon, assert_gap_free
 from drivers.virtual import VirtualPlant
 from rt_core.control import preset
 from rt_core.daemon import RtDaemon
-from rt_core.daemon_config import DaemonConfig
+from rt_core.daemon_config import DaemonConfig, SecurityConfig
 from rt_core.params import DEFAULT_PARAMS, with_overrides
 from rt_core.plant import FAULT_DRIVE, RECOVERY_DONE, RECOVERY_FAILED, RECOVERY_RUNNING, SENS_FAULT, Recovery
 from rt_core.protocol import decode_reply, encode_request
@@ -230,20 +230,32 @@ def test_bad_configuration_exits_2_with_one_line_and_binds_nothing(tmp_path, con
         s.bind(("127.0.0.1", port))  # nothing was bound
 
 
-def test_daemon_md_lists_every_safety_key_with_its_default():
-    """The [safety] table of docs/DAEMON.md is what users tune from: every SafetyConfig field, with
-    the default the code really has."""
+def _documented_default(text: str):
+    """A default as DAEMON.md's tables write it: none, true/false, `a string` or `[list]`, a number."""
+    text = text.strip()
+    if text in ("none", "true", "false"):
+        return {"none": None, "true": True, "false": False}[text]
+    if text.startswith("`"):
+        return text.strip("`")
+    return float(text)
+
+
+@pytest.mark.parametrize("section,config,end", [("daemon", DaemonConfig, "security"),
+                                                 ("security", SecurityConfig, "safety"),
+                                                 ("safety", SafetyConfig, "controller")])
+def test_daemon_md_lists_every_configuration_key_with_its_default(section, config, end):
+    """The tables of docs/DAEMON.md are what users configure from: every field of the section's
+    dataclass, with the default the code really has."""
     text = (Path(__file__).parents[1] / "docs" / "DAEMON.md").read_text()
-    section = text[text.index("**`[safety]`**"):text.index("**`[controller]`**")]
-    rows = {name: value.strip() for name, value in re.findall(r"^\| `(\w+)` \| ([^|]+) \|", section, re.M)}
-    defaults = SafetyConfig()
-    assert set(rows) == {f.name for f in fields(SafetyConfig)}
+    table = text[text.index(f"**`[{section}]`**"):text.index(f"**`[{end}]`**")]
+    rows = {name: value for name, value in re.findall(r"^\| `(\w+)` \| ([^|]+) \|", table, re.M)}
+    assert set(rows) == {f.name for f in fields(config)}
+    defaults = config()
     for name, documented in rows.items():
         default = getattr(defaults, name)
         if isinstance(default, tuple):
-            assert documented == f"`{list(default)}`", name
-        else:
-            assert float(documented) == default, name
+            default = str(list(default))
+        assert _documented_default(documented) == default, name
 
 
 def test_bad_configuration_starts_no_child_process(tmp_path):
