@@ -131,6 +131,21 @@ def record_lateness_k(hist: np.ndarray, counters: np.ndarray, bin_ns: int, perio
 
 
 @njit
+def rank_bins_k(hist: np.ndarray, ranks: np.ndarray, bins: np.ndarray) -> None:
+    """bins[j] = the index of the bin holding the ranks[j]-th sample (ranks ascending, 1-based, at
+    most the sample count): one pass over the histogram for all of them."""
+    total = 0
+    j = 0
+    for i in range(hist.shape[0]):
+        total += hist[i]
+        while j < ranks.shape[0] and total >= ranks[j]:
+            bins[j] = i
+            j += 1
+        if j == ranks.shape[0]:
+            return
+
+
+@njit
 def record_phase_k(phase_max: np.ndarray, k: int, dt_ns: int) -> None:
     """Keep the largest duration seen for phase k (ns)."""
     if dt_ns > phase_max[k]:
@@ -155,6 +170,7 @@ class LoopStats:
         self.phase_max = np.zeros(max(1, len(self.phases)), dtype=np.int64)
         record_lateness_k(self.hist, self.counters, self.bin_ns, self.period_ns, 0)  # compile now
         record_phase_k(self.phase_max, 0, 0)
+        rank_bins_k(self.hist, np.ones(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
         self.reset()
 
     def reset(self) -> None:
@@ -177,28 +193,35 @@ class LoopStats:
     def percentile_ns(self, q: float) -> float:
         """Lateness below which a fraction q of the samples lie: the upper edge of the bin holding the
         ceil(q n)-th sample (exact to one bin), never above the exact maximum. NaN with no samples."""
+        return self.percentiles_ns((q,))[0]
+
+    def percentiles_ns(self, qs: Sequence[float]) -> list[float]:
+        """`percentile_ns` of each fraction in `qs` (ascending), in one compiled pass over the
+        histogram: status asks for three every time, and this runs beside the RT loop."""
         n = int(self.counters[_C_N])
         if n == 0:
-            return math.nan
-        target = max(1, math.ceil(q * n))
-        i = int(np.searchsorted(np.cumsum(self.hist), target))
-        if i >= self.hist.shape[0] - 1:  # overflow bin: only the maximum is known
-            return float(self.counters[_C_MAX])
-        return float(min((i + 1) * self.bin_ns, self.counters[_C_MAX]))
+            return [math.nan] * len(qs)
+        ranks = np.array([max(1, min(n, math.ceil(q * n))) for q in qs], dtype=np.int64)
+        bins = np.zeros(len(qs), dtype=np.int64)
+        rank_bins_k(self.hist, ranks, bins)
+        largest = float(self.counters[_C_MAX])
+        overflow = self.hist.shape[0] - 1  # only the maximum is known there
+        return [largest if i >= overflow else float(min((i + 1) * self.bin_ns, largest)) for i in bins]
 
     def snapshot(self) -> dict[str, float]:
         """Plain numbers for status and benchmarks (times in microseconds)."""
         c = self.counters
         n = int(c[_C_N])
+        p50, p99, p999 = self.percentiles_ns((0.50, 0.99, 0.999))
         snap: dict[str, float] = {
             "cycles": n,
             "missed": int(c[_C_MISSED]),
             "consecutive_missed": int(c[_C_CONSEC]),
             "max_consecutive_missed": int(c[_C_MAX_CONSEC]),
             "lateness_mean_us": c[_C_SUM] / n / 1e3 if n else math.nan,
-            "lateness_p50_us": self.percentile_ns(0.50) / 1e3,
-            "lateness_p99_us": self.percentile_ns(0.99) / 1e3,
-            "lateness_p999_us": self.percentile_ns(0.999) / 1e3,
+            "lateness_p50_us": p50 / 1e3,
+            "lateness_p99_us": p99 / 1e3,
+            "lateness_p999_us": p999 / 1e3,
             "lateness_max_us": c[_C_MAX] / 1e3 if n else math.nan,
             "lateness_overflow": int(self.hist[-1]),
         }
