@@ -319,9 +319,15 @@ def _torque_mode(mode: int) -> bool:
 
 
 @njit
+def _holding(D: np.ndarray, mode: int) -> bool:
+    """A latched fault of hold_faults: its smooth stop, then its end point, torque on."""
+    return mode == MODE_FAULT and D[D_FAULT_HOLD] != 0.0
+
+
+@njit
 def _torque_on(D: np.ndarray, mode: int) -> bool:
-    """Torque is commanded in the torque modes and in a FAULT that holds (hold_faults)."""
-    return _torque_mode(mode) or (mode == MODE_FAULT and D[D_FAULT_HOLD] != 0.0)
+    """Torque is commanded in the torque modes and in a FAULT that holds."""
+    return _torque_mode(mode) or _holding(D, mode)
 
 
 @njit
@@ -395,7 +401,7 @@ def _reference(D: np.ndarray, L: np.ndarray, S: np.ndarray, ref: np.ndarray, mod
         k = min(int(D[D_REF_IDX]), ref.shape[0] - 1)
         for c in range(REF_SIZE):
             D[D_REF + c] = ref[k, c]
-    elif mode == MODE_STOPPING or (mode == MODE_FAULT and D[D_FAULT_HOLD] != 0.0):
+    elif mode == MODE_STOPPING or _holding(D, mode):
         t = min(D[D_STOP_K], D[D_STOP_N]) * L[L_DT]
         p1, v1, a1 = stop_sample(D, 0, t)
         p2, v2, a2 = stop_sample(D, 1, t)
@@ -584,8 +590,8 @@ def _progress(D: np.ndarray, ref: np.ndarray, L: np.ndarray, mode: int) -> int:
             return MODE_ENABLED
         plan_stop(D, L, ref[last, 0], ref[last, 1], ref[last, 2], ref[last, 3], ref[last, 4], ref[last, 5])
         return MODE_STOPPING
-    if mode == MODE_FAULT:
-        if D[D_FAULT_HOLD] != 0.0 and D[D_STOP_K] < D[D_STOP_N]:
+    if _holding(D, mode):
+        if D[D_STOP_K] < D[D_STOP_N]:
             D[D_STOP_K] += 1.0  # the hold's stop, then its end point for as long as the hold lasts
         return mode
     if mode == MODE_STOPPING:

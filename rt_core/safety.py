@@ -120,6 +120,21 @@ def _f(default: Any, unit: str, lo: float, hi: float, doc: str, integer: bool = 
                                             "lo_open": lo_open})
 
 
+def _check_hold_faults(value: Any) -> tuple[str, ...]:
+    """hold_faults as a sorted tuple of distinct fault names, each one of HOLDABLE."""
+    where = f"[safety] hold_faults = {value!r}"
+    holdable = ", ".join(FAULT_NAMES[c] for c in sorted(HOLDABLE))
+    if isinstance(value, str) or not isinstance(value, (list, tuple)):
+        raise SafetyConfigError(f"{where}: must be a list of fault names (of {holdable})")
+    for name in value:
+        if not isinstance(name, str) or name not in FAULT_CODES or name == "NONE":
+            raise SafetyConfigError(f"{where}: {name!r} is no fault name; holdable: {holdable}")
+        if FAULT_CODES[name] not in HOLDABLE:
+            raise SafetyConfigError(f"{where}: {name!r} cannot be held; only {holdable} can (any other fault "
+                                    "means the sensors, the estimate or the drives cannot be trusted)")
+    return tuple(sorted(set(value)))
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """Every limit the RT cycle enforces (SI units; ranges are what validation accepts)."""
@@ -154,16 +169,17 @@ class SafetyConfig:
     emf_travel: float = _f(0.015, "rad", 0.001, 1.0, "distance the back-EMF speed may run ahead of the "
                            "estimate beyond the tolerance (a CUSUM)")
     hold_faults: tuple[str, ...] = field(default=(), metadata={
-        "unit": "fault names", "doc": "faults answered by a smooth stop and hold (torque kept) instead of "
-        "torque off; only " + ", ".join(FAULT_NAMES[c] for c in sorted(HOLDABLE)) + "; default none"})
+        "unit": "fault names", "check": _check_hold_faults,
+        "doc": "faults answered by a smooth stop and hold (torque kept) instead of torque off; only "
+               + ", ".join(FAULT_NAMES[c] for c in sorted(HOLDABLE))})
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "hold_faults", _check_hold_faults(self.hold_faults))
         for f in fields(self):
-            if f.name == "hold_faults":
-                continue
             value = getattr(self, f.name)
             m = f.metadata
+            if "check" in m:  # a field that is not a bounded number validates (and normalises) itself
+                object.__setattr__(self, f.name, m["check"](value))
+                continue
             where = f"[safety] {f.name} = {value!r}"
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise SafetyConfigError(f"{where}: must be a number ({m['unit']})")
@@ -187,21 +203,6 @@ class SafetyConfig:
             if key not in valid:
                 raise SafetyConfigError(f"unknown key [safety] {key}; valid: {', '.join(sorted(valid))}")
         return cls(**values)
-
-
-def _check_hold_faults(value: Any) -> tuple[str, ...]:
-    """hold_faults as a sorted tuple of distinct fault names, each one of HOLDABLE."""
-    where = f"[safety] hold_faults = {value!r}"
-    holdable = ", ".join(FAULT_NAMES[c] for c in sorted(HOLDABLE))
-    if isinstance(value, str) or not isinstance(value, (list, tuple)):
-        raise SafetyConfigError(f"{where}: must be a list of fault names (of {holdable})")
-    for name in value:
-        if not isinstance(name, str) or name not in FAULT_CODES or name == "NONE":
-            raise SafetyConfigError(f"{where}: {name!r} is no fault name; holdable: {holdable}")
-        if FAULT_CODES[name] not in HOLDABLE:
-            raise SafetyConfigError(f"{where}: {name!r} cannot be held; only {holdable} can (any other fault "
-                                    "means the sensors, the estimate or the drives cannot be trusted)")
-    return tuple(sorted(set(value)))
 
 
 def pack_limits(safety: SafetyConfig, params: ItbotParams) -> np.ndarray:

@@ -206,6 +206,8 @@ def _cli(*args, timeout=60):
     ("[safty]\nx = 1\n", (), "unknown section [safty]"),
     ("[safety]\nfollowing_error = -0.1\n", (), "[safety] following_error = -0.1"),
     ("[safety]\nstuck_travel = 0.001\n", (), "stuck_travel = 0.001: must be at least 4 hall counts"),
+    ('[safety]\nhold_faults = ["PLANT_FAULT"]\n', (), "'PLANT_FAULT' cannot be held"),
+    ('[safety]\nhold_faults = "HEARTBEAT_LOST"\n', (), "must be a list of fault names"),
     ("[daemon]\nspin = 1\n", (), "unknown key [daemon] spin"),
     ("", ("--plant-opt", "q0=[1, 2, 3]"), "option q0"),
     ("", ("--can-interface", "vcan0"), "applies to the can plant only"),
