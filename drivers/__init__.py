@@ -199,7 +199,7 @@ def check_float(lo: float = -math.inf, hi: float = math.inf) -> Callable[[Any], 
     return check
 
 
-# Bounds of the initial-state options: not robot parameters (the soft limits are, rt_core.params) but
+# Bounds of the initial-state options: not robot parameters (the soft limits are, model.params) but
 # the physically possible range, so that nonsense (q0 = [1e308, 0]) is refused as bad input while an
 # arm deliberately started beyond its soft limits (recovery tests) is still allowed.
 JOINT_ANGLE_BOUND = 2.0 * math.pi  # rad: one turn either way covers every pose of a revolute joint
@@ -265,7 +265,7 @@ def check_path(value: Any) -> str:
 
 def check_params(value: Any) -> Any:
     """None (defaults), an ItbotParams, or a TOML file of overrides (loaded and validated now)."""
-    from rt_core.params import ItbotParams, ParamError, load_params
+    from model.params import ItbotParams, ParamError, load_params
 
     if value is None or isinstance(value, ItbotParams):
         return value

@@ -32,9 +32,9 @@ import numpy as np
 import zmq
 
 from drivers import JOINT_ANGLE_BOUND, Option, check_params
-from rt_core.actuation import hall_angle, pack_actuation, torque_to_current_k
-from rt_core.interaction import INTERACTION_PRESETS
-from rt_core.params import ItbotParams, load_params
+from model.actuation import hall_angle, pack_actuation, torque_to_current_k
+from model.interaction import INTERACTION_PRESETS
+from model.params import ItbotParams, load_params
 from rt_core.plant import (
     EFFORT_CURRENT,
     FAULT_NONE,
@@ -61,8 +61,8 @@ from rt_core.plant import (
     brake_command,
     new_sensors,
 )
-from rt_core.protocol import DEFAULT_FPGA_ENDPOINT
-from rt_core.worker import start_itbot
+from wire.protocol import DEFAULT_FPGA_ENDPOINT
+from wire.worker import start_itbot
 
 # {"seq": uint64, "i_ref": [float64, float64], "brake": bool} in msgpack, written in place every
 # cycle; without the brake field when the caller sends torques only (the process keeps the command).

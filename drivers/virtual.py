@@ -1,6 +1,6 @@
 """`virtual`: the FPGA emulation in-process, in lockstep with the RT loop.
 
-Each exchange converts the joint torques into motor current setpoints (rt_core.actuation), advances
+Each exchange converts the joint torques into motor current setpoints (model.actuation), advances
 the emulation exactly one RT period (substeps x 50 us of virtual time) and reads the sample back, so
 the RT loop sees what it would see from the FPGA: hall counts, measured currents, the force sensor.
 The hooks `inject_disturbance` and `inject_sensor_fault` let tests break the plant on purpose.
@@ -35,9 +35,9 @@ from fpga_sim.drive import (
     X_BRAKE_CMD,
 )
 from fpga_sim.process import FIDELITIES, INTERACTIONS, MAX_CURRENT_REQUEST, Emulation, emulation_period_k
-from rt_core.actuation import hall_angle_k, pack_actuation, torque_to_current_k
-from rt_core.jit import njit
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
+from model.actuation import hall_angle_k, pack_actuation, torque_to_current_k
+from model.jit import njit
+from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core.plant import (
     ACT_BRAKE,
     EFFORT_CURRENT,
@@ -199,7 +199,7 @@ class VirtualPlant(Plant):
     def __init__(self, params: ItbotParams | None = None, q0: tuple[float, float] | None = None,
                  dq0: tuple[float, float] = (0.0, 0.0), interaction: str | np.ndarray = "none", seed: int = 0,
                  brakes: str = "engaged", fidelity: str = "full") -> None:
-        """`interaction`: a preset name (INTERACTIONS) or a packed `rt_core.interaction` vector."""
+        """`interaction`: a preset name (INTERACTIONS) or a packed `model.interaction` vector."""
         super().__init__()
         self.params = params or DEFAULT_PARAMS
         self._init = (q0, dq0, interaction, seed, brakes == "engaged", fidelity)

@@ -1,5 +1,5 @@
 """FPGA tier emulation: 50 us PI current loop, motor electrics, hall counting and robot physics in
-virtual time. Depends on rt_core.params / rt_core.model only."""
+virtual time. Depends on model.params / model.arm only."""
 
 from fpga_sim import drive as _drive
 from fpga_sim.drive import *  # noqa: F403  (layouts D_*, X_*, M_*; pack_drive, new_state, ...)

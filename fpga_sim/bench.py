@@ -15,9 +15,9 @@ import numpy as np
 
 from fpga_sim.drive import D_NSUB, M_DQ1, M_Q1, M_SIZE, X_NSTEP, new_state, pack_drive
 from fpga_sim.kernel import ideal_step_period, step_period
-from rt_core.actuation import pack_actuation, torque_to_current_k
-from rt_core.jit import njit
-from rt_core.model import pack_model
+from model.actuation import pack_actuation, torque_to_current_k
+from model.arm import pack_model
+from model.jit import njit
 
 
 @njit
@@ -27,7 +27,7 @@ def _closed_loop(D: np.ndarray, P: np.ndarray, A: np.ndarray, X: np.ndarray, per
     """PD tracking of q_ref = (0.5 sin t, 0.8 cos t) on the true state (a cost stand-in for the
     RT controller, which uses the counts), the handle pushed with `push` N along x; returns the
     final joint-1 error (keeps the loop live). The other arrays are the period's scratch, zeroed
-    (kernels do not allocate: rt_core.jit)."""
+    (kernels do not allocate: model.jit)."""
     f_ext[0] = push
     meas[M_Q1] = X[0]
     meas[M_Q1 + 1] = X[1]

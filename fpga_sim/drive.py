@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
+from model.params import DEFAULT_PARAMS, ItbotParams
 
 FRICTION_V_EPS = 1e-3
 """Coulomb regularisation speed (rad/s, joint side); see `D_VEPS`. Not a machine parameter: a

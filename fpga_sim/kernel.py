@@ -78,8 +78,8 @@ from fpga_sim.drive import (
     X_Q2,
     X_S1,
 )
-from rt_core.jit import njit
-from rt_core.model import forward_dynamics_sc_k, jacobian_sc_k, mass_sc_k
+from model.arm import forward_dynamics_sc_k, jacobian_sc_k, mass_sc_k
+from model.jit import njit
 
 
 @njit

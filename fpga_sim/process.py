@@ -58,15 +58,15 @@ from fpga_sim.drive import (
     pack_drive,
 )
 from fpga_sim.kernel import ideal_braked_period, seed_noise, step_period
-from rt_core.interaction import INTERACTION_PRESETS, interaction_force_k, interaction_preset, pack_interaction
-from rt_core.jit import njit
-from rt_core.model import fk_k, jacobian_k, pack_model, rest_pose
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
-from rt_core.protocol import DEFAULT_FPGA_ENDPOINT
+from model.arm import fk_k, jacobian_k, pack_model, rest_pose
+from model.interaction import INTERACTION_PRESETS, interaction_force_k, interaction_preset, pack_interaction
+from model.jit import njit
+from model.params import DEFAULT_PARAMS, ItbotParams
+from wire.protocol import DEFAULT_FPGA_ENDPOINT
 
 MAX_MESSAGE_BYTES = 1024  # a valid request is under 100 bytes
 MAX_CURRENT_REQUEST = 1000.0  # A; anything larger is garbage, not a setpoint (the loop clamps far lower)
-INTERACTIONS = tuple(INTERACTION_PRESETS)  # patient hand models (rt_core.interaction); "none" = no force
+INTERACTIONS = tuple(INTERACTION_PRESETS)  # patient hand models (model.interaction); "none" = no force
 FIDELITIES = ("full", "ideal")  # the full actuator emulation, or joint torque applied to the rigid body
 
 
@@ -101,7 +101,7 @@ class Emulation:
     writes into them. `i_ref`, `tau_dist` and the brake command (`release_brakes`) are the inputs of
     the next period (in the "ideal" fidelity `i_ref` carries joint torques, N m, instead of motor
     currents); the handle force `f_ext` comes from the interaction model (a preset name or a packed
-    `rt_core.interaction` vector), evaluated at the start of each period and held. With
+    `model.interaction` vector), evaluated at the start of each period and held. With
     `brakes_engaged` (the `virtual` plant and the FPGA-sim process) the holding brakes start engaged,
     as spring-applied brakes are with the power off, and every reset engages them again; without it
     (a host that never commands them, such as the CAN virtual drives until they drive a brake
@@ -133,7 +133,7 @@ class Emulation:
         self.tau_dist = np.zeros((self.params.timing.substeps, 2))
         self.f_ext = np.zeros(2)
         self.hand_force = np.zeros(2)  # a simulated hand's push on the handle (N, base frame), added
-        # signed angle per count: the plants read a count as rt_core.actuation.hall_angle_k(count, this)
+        # signed angle per count: the plants read a count as model.actuation.hall_angle_k(count, this)
         self.rad_per_count = np.array([self.D[D_DIR1] * self.D[D_RES1],
                                        self.D[D_DIR1 + 1] * self.D[D_RES1 + 1]])
         self.step()  # load or compile the kernel now, not in the first RT cycle

@@ -1,2 +1,2 @@
 """Supervisory HMI: client library, CLI, monitor, recording and plots. Depends only on the wire
-protocol (rt_core.protocol); never imports numba."""
+protocol (wire.protocol); never imports numba."""

@@ -12,7 +12,7 @@ code NOT_CONTROLLER; `estop()` always works. CURVE: pass `server_key` (the daemo
 and `client_key` (this client's secret key file, in the daemon's allow-list).
 
 Sockets are not thread-safe: use one `Client` per thread (`Heartbeat` opens its own). Imports only
-pyzmq, `rt_core.protocol` and `rt_core.worker` (standard library), never numba.
+pyzmq, `wire.protocol` and `wire.worker` (standard library), never numba.
 
     from hmi.client import Client
 
@@ -36,7 +36,7 @@ import zmq
 import zmq.auth
 
 from hmi.telemetry import TelemetrySubscriber
-from rt_core.protocol import (
+from wire.protocol import (
     BAD_MESSAGE,
     DEFAULT_COMMAND_ENDPOINT,
     DEFAULT_TELEMETRY_ENDPOINT,
@@ -48,7 +48,7 @@ from rt_core.protocol import (
     decode_reply,
     encode_request,
 )
-from rt_core.worker import WorkerThread
+from wire.worker import WorkerThread
 
 NO_REPLY = "NO_REPLY"  # client side: no reply within the timeout (no daemon, or it is stuck)
 DEFAULT_TIMEOUT = 2.0  # s; a loopback round trip takes about 0.1 ms, the daemon bounds its own waits

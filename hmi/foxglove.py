@@ -29,7 +29,7 @@ from hmi.schemas import (
     to_json_bytes,
 )
 from hmi.telemetry import TelemetrySubscriber
-from rt_core.protocol import ProtocolError
+from wire.protocol import ProtocolError
 
 DEFAULT_PORT = 8765  # Foxglove's default for "Foxglove WebSocket" connections
 DEFAULT_BACKLOG = 4096  # messages queued per client before the SDK drops for that client (4 s at 1 kHz)

@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from hmi.client import Client, DaemonError, is_ready
-from rt_core.worker import start_itbot
+from wire.worker import start_itbot
 
 
 def free_tcp_endpoint() -> str:
@@ -31,7 +31,7 @@ def free_tcp_endpoint() -> str:
 
 
 class DaemonProcess:
-    """`itbot rt --plant PLANT ...` (`rt_core.worker.start_itbot`) on its own endpoints; a context
+    """`itbot rt --plant PLANT ...` (`wire.worker.start_itbot`) on its own endpoints; a context
     manager."""
 
     def __init__(self, plant: str = "virtual", extra_args: Sequence[str] = (), *,

@@ -23,7 +23,7 @@ import zmq
 from hmi import units
 from hmi.client import Client, DaemonError
 from hmi.telemetry import TelemetrySubscriber
-from rt_core.protocol import MODE_ESTOP, MODE_FAULT, MODE_NAMES
+from wire.state import MODE_ESTOP, MODE_FAULT, MODE_NAMES
 
 STALE_AFTER = 1.0  # s without telemetry before the view says so and polls `status` instead
 STATUS_POLL_PERIOD = 1.0  # s between `status` requests while telemetry is stale

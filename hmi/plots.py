@@ -158,7 +158,7 @@ def plot_recording(recording: str | Path, out_dir: str | Path, title: str | None
     there are none). Returns (figure paths, metrics). Raises ValueError for an unusable recording."""
     from hmi.metrics import tracking_metrics
     from hmi.recording import check_continuity, read_recording
-    from rt_core.protocol import MODE_RUNNING
+    from wire.state import MODE_RUNNING
 
     rec = read_recording(recording)
     if not rec.samples:

@@ -53,7 +53,8 @@ from hmi.schemas import (
 )
 from hmi.telemetry import Message as TelemetryMessage
 from hmi.telemetry import TelemetrySubscriber
-from rt_core.protocol import MODE_NAMES, PROTOCOL_VERSION, STATE_FIELDS, ProtocolError
+from wire.protocol import PROTOCOL_VERSION, ProtocolError
+from wire.state import MODE_NAMES, STATE_FIELDS
 
 DEFAULT_FLUSH_INTERVAL = 0.5  # s: the most a killed recorder can lose
 DEFAULT_CHUNK_SIZE = 1 << 20  # bytes: chunks also end at this size between flushes

@@ -18,7 +18,7 @@ import json
 import math
 from typing import Any
 
-from rt_core.protocol import MODE_NAMES, STATE_FIELDS, STATE_INT_KEYS
+from wire.state import MODE_NAMES, STATE_FIELDS, STATE_INT_KEYS
 
 STATE_TOPIC = "itbot/state"
 STATUS_TOPIC = "itbot/status"
@@ -43,7 +43,7 @@ def _object(description: str, properties: dict[str, Any]) -> dict[str, Any]:
 
 
 def state_schema() -> dict[str, Any]:
-    """JSON Schema of one itbot/state sample, generated from rt_core.protocol.STATE_FIELDS: unit and
+    """JSON Schema of one itbot/state sample, generated from wire.state.STATE_FIELDS: unit and
     meaning per field; vectors are arrays of 2 (joint 1, joint 2 or x, y)."""
     props: dict[str, Any] = {}
     for f in STATE_FIELDS:

@@ -62,7 +62,7 @@ def from_recording(path: str | Path, title: str | None = None) -> Session:
     mcap library's stream reader (`hmi.recording.read_recording`). Raises ValueError when the file
     has no samples or lacks the patient-effort fields (a daemon older than them)."""
     from hmi.recording import read_recording
-    from rt_core.protocol import MODE_RUNNING
+    from wire.state import MODE_RUNNING
 
     rec = read_recording(path)
     if not rec.samples:

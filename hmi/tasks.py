@@ -13,7 +13,7 @@ import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from rt_core.taskspec import ParamSpec, TaskError
+from wire.taskspec import ParamSpec, TaskError
 
 TaskParamError = TaskError
 """A task or parameter the catalog does not allow; the message names it and what is valid."""

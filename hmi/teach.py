@@ -29,8 +29,8 @@ from numpy.typing import ArrayLike
 
 from hmi.client import Client
 from hmi.telemetry import TelemetrySubscriber
-from rt_core.protocol import MODE_CODES
-from rt_core.taskspec import MAX_POINTS
+from wire.state import MODE_CODES
+from wire.taskspec import MAX_POINTS
 
 FREE_DRIVE = MODE_CODES["FREE_DRIVE"]
 DEFAULT_SAMPLE_TIME = 0.02  # s between waypoints: 60 s of teaching fit one request (MAX_POINTS)

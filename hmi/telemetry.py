@@ -1,7 +1,7 @@
 """The one telemetry subscriber: a ZeroMQ SUB client for "itbot/state" and "itbot/status".
 
 It lives here, not in `rt_core.telemetry`, because its users (the HMI, the recorder, tests, third-party
-tools) must not pay for numba: it imports pyzmq and `rt_core.protocol` only. It decodes with the
+tools) must not pay for numba: it imports pyzmq and `wire.protocol` only. It decodes with the
 protocol's strict decoders and tracks the cycle counter with `SeqTracker`, so every lost sample
 shows up as a `Gap` instead of going unnoticed (PUB/SUB drops silently at the high-water mark).
 """
@@ -16,7 +16,7 @@ from typing import Any
 
 import zmq
 
-from rt_core.protocol import (
+from wire.protocol import (
     BAD_MESSAGE,
     DEFAULT_TELEMETRY_ENDPOINT,
     TOPIC_STATE,

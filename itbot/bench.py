@@ -132,9 +132,9 @@ def bench_sim_cost(periods: int) -> dict[str, float]:
     compiled exchange alone and the RT cycle alone, each in a compiled loop of `periods` periods on
     the session's own arrays, best of 3, side by side in one run."""
     from itbot import sim
+    from model.params import DEFAULT_PARAMS
     from rt_core import control
     from rt_core import cycle as C
-    from rt_core.params import DEFAULT_PARAMS
 
     session = sim.open_session(DEFAULT_PARAMS, DEFAULT_PARAMS, control.preset("paper-s3", kind="fbc_dfk"),
                                "full", np.array([0.3, 1.1]), None, None, None)
@@ -162,9 +162,9 @@ def bench_sim_cost(periods: int) -> dict[str, float]:
 
 def arm_mjcf(params: Any = None) -> str:
     """MJCF of the iTbot arm for MuJoCo, rigid body only: the two links' masses, centres of gravity
-    and inertias of rt_core.params, the reflected rotor inertia as each joint's armature, gravity in
+    and inertias of model.params, the reflected rotor inertia as each joint's armature, gravity in
     the plane of motion (vertical mounting), no friction, no motors, explicit Euler at fpga_dt."""
-    from rt_core.params import DEFAULT_PARAMS
+    from model.params import DEFAULT_PARAMS
 
     p = params or DEFAULT_PARAMS
     r, (j1, j2) = p.robot, p.joints
@@ -346,7 +346,7 @@ def bench_loop(quick: bool, fifo_permitted: bool, progress: Callable[[str], None
 
 def _exchange_times(plant: Any, cycles: int) -> np.ndarray:
     """Wall time (ns) of each exchange, gravity torque held, GC frozen as in the daemon."""
-    from rt_core.model import gravity
+    from model.arm import gravity
     from rt_core.pacer import freeze_gc, thaw_gc
     from rt_core.plant import new_sensors
 

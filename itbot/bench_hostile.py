@@ -38,9 +38,9 @@ import zmq
 
 from hmi.client import curve_options
 from itbot.bench import _free_port
-from rt_core.protocol import MAX_REQUEST_BYTES
-from rt_core.security import generate_keys
-from rt_core.server import HARD_LIMIT_FACTOR
+from rtd.security import generate_keys
+from rtd.server import HARD_LIMIT_FACTOR
+from wire.protocol import MAX_REQUEST_BYTES
 
 CONFIG = """[robot]
 mounting = "horizontal"
@@ -68,7 +68,7 @@ def rss_mb(pid: int) -> float:
 def thread_cpu_s(pid: int) -> dict[str, float]:
     """CPU seconds (user + system) each thread of process `pid` has used so far, by thread name
     (/proc/PID/task/*/stat; threads of one name summed; {} once the process is gone). The daemon
-    names its service threads (rt_core.worker), libzmq its I/O threads (ZMQbg/IO/N); the RT loop runs
+    names its service threads (wire.worker), libzmq its I/O threads (ZMQbg/IO/N); the RT loop runs
     in the main thread, named after the program."""
     tick = os.sysconf("SC_CLK_TCK")
     used: dict[str, float] = {}

@@ -47,7 +47,7 @@ import msgpack
 import numpy as np
 import zmq
 
-from rt_core.protocol import SeqTracker
+from wire.protocol import SeqTracker
 
 PERIOD_S = 1e-3
 Q0 = (0.3324, 1.1040)  # rad: the default reach's start point (IK of (0.15, 0.25) m), so the task starts there

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from itbot.sim import HallFault, SimResult, simulate
+from model.arm import inverse_kinematics
+from model.interaction import InteractionConfig, interaction_preset, pack_interaction
+from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core import control, tasks
 from rt_core import trajectory as tr
-from rt_core.interaction import InteractionConfig, interaction_preset, pack_interaction
-from rt_core.model import inverse_kinematics
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
 from rt_core.safety import SafetyConfig
 from rt_core.therapy import TherapyConfig
 
@@ -35,7 +35,7 @@ class Scenario:
     description: str
     controller: Callable[[], control.ControllerConfig]
     disturbance: str  # "paper" (section 5, scenario 2) or "none"
-    interaction: str  # rt_core.interaction preset
+    interaction: str  # model.interaction preset
     task: str | None  # rt_core.tasks name, or None for the paper's sinusoid
     duration: float  # default horizon (s); tasks default to their own length
     safety: Callable[[], SafetyConfig] = SafetyConfig  # the RT cycle's limits during the run

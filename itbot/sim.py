@@ -35,15 +35,14 @@ from drivers.virtual import VirtualPlant, exchange_k
 from fpga_sim.drive import X_HOLD1, X_LATE, X_MISS1
 from hmi.metrics import tracking_metrics
 from hmi.session import Session
+from model.arm import fk_k, pack_model
+from model.jit import compile_notice, njit
+from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core import control
 from rt_core import cycle as C
 from rt_core.control import O_DHAT, O_DQHAT, O_QHAT, O_SAT
 from rt_core.effort import EF_F, EF_F_SD, EF_TAU, pack_effort
-from rt_core.jit import compile_notice, njit
-from rt_core.model import fk_k, pack_model
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
 from rt_core.plant import EFFORT_CURRENT, SENS_COUNT1, SENS_EFFORT1, SENS_EFFORT_KIND, SENS_FX, SENS_TRUE_Q1
-from rt_core.protocol import MODE_ENABLED, MODE_NAMES
 from rt_core.safety import (
     FAULT_NAMES,
     L_ALIVE_N,
@@ -58,6 +57,7 @@ from rt_core.safety import (
 from rt_core.telemetry import T_MODE, T_TAUP1
 from rt_core.therapy import TW_SIZE, TherapyConfig, therapy_status
 from rt_core.trajectory import approach
+from wire.state import MODE_ENABLED, MODE_NAMES
 
 FIDELITIES = ("ideal", "full")
 EFFORT_SETTLE = 500  # cycles: the filter's start-up, left out of the effort estimate's error
@@ -85,7 +85,7 @@ L_COUNT = 25  # 2: hall counts as read (whole numbers); NaN in ideal fidelity
 L_TAUH = 27  # 2: estimated patient torque per joint (N m), rt_core.effort
 L_FHAT = 29  # 2: estimated handle force (N), base frame
 L_FHAT_SD = 31  # 2: its 1-sigma from the filter covariance (N)
-L_MODE = 33  # the daemon mode after the cycle (rt_core.protocol MODE_*)
+L_MODE = 33  # the daemon mode after the cycle (wire.protocol MODE_*)
 L_FAULT = 34  # the latched fault code after the cycle (rt_core.safety F_*), 0 = none
 L_SIZE = 35
 

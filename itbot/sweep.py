@@ -29,9 +29,9 @@ import numpy as np
 
 from itbot.scenarios import SCENARIOS, SetpointJitter, run_scenario
 from itbot.sim import HALL_FAULTS, HallFault, SimError, SimResult
+from model.interaction import INTERACTION_PRESETS, interaction_preset
+from model.params import DEFAULT_PARAMS, ItbotParams, ParamError, with_overrides
 from rt_core import control
-from rt_core.interaction import INTERACTION_PRESETS, interaction_preset
-from rt_core.params import DEFAULT_PARAMS, ItbotParams, ParamError, with_overrides
 from rt_core.trajectory import Trajectory
 
 PHYSICAL = ("robot", "joint1", "joint2", "amplifier")  # sections a plant may differ in ([timing] may not)
@@ -283,7 +283,7 @@ _TOP_KEYS = {"seed", "plants", "scenarios", "controllers", "fidelity", "duration
 def parse_spec(data: dict[str, Any], base: SweepSpec = DEFAULT_SPEC,
                config_dir: Path | None = None) -> SweepSpec:
     """A SweepSpec from a decoded TOML sweep file (keys missing from it keep `base`'s values)."""
-    from rt_core.params import check_table
+    from model.params import check_table
 
     check_table("sweep", data, _TOP_KEYS, SweepError)
     changes: dict[str, Any] = {}
@@ -423,8 +423,8 @@ def resolve_controllers(names: Sequence[str], config_dir: Path | None = None
 
 def load_controller_file(path: Path) -> control.ControllerConfig:
     """The [controller] table of a TOML file (a preset `itbot tune` wrote, or an `itbot rt` config)."""
-    from rt_core.daemon_config import ConfigError, controller_from_mapping
-    from rt_core.params import read_toml
+    from model.params import read_toml
+    from rtd.config import ConfigError, controller_from_mapping
 
     valid = f"{', '.join(SCENARIO_CONTROLLERS)}, a preset ({', '.join(control.PRESETS)}) or a TOML file"
     if not path.suffix == ".toml":

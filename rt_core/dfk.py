@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rt_core.jit import njit
+from model.jit import njit
 
 # K (constants): the per-joint ZOH model is the same for both joints (same sample time).
 K_AD = 0  # 4x4 row-major Ad of one joint's chain [th, dth, d, dd]

@@ -34,14 +34,14 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from model.arm import P_G1, P_G2, P_SIZE, bias_k, jacobian_k, mass_k, pack_model
+from model.jit import njit
+from model.params import DEFAULT_PARAMS, ItbotParams, param_field
 from rt_core.control import O_DHAT, O_DQHAT, O_QHAT, O_TAU, O_VT, control_step
 from rt_core.dfk import S_P
-from rt_core.jit import njit
-from rt_core.model import P_G1, P_G2, P_SIZE, bias_k, jacobian_k, mass_k, pack_model
-from rt_core.params import DEFAULT_PARAMS, ItbotParams, param_field
 
 # E: constants of the estimate.
-E_MODEL = 0  # P_SIZE entries: the model the estimate inverts (rt_core.model layout)
+E_MODEL = 0  # P_SIZE entries: the model the estimate inverts (model.arm layout)
 E_FV = E_MODEL + P_SIZE  # 2: viscous joint friction (N m s/rad)
 E_FC = E_FV + 2  # 2: Coulomb joint friction (N m)
 E_FEPS = E_FC + 2  # Coulomb regularisation speed of the estimate (rad/s)

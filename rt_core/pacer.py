@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from rt_core.jit import njit
+from model.jit import njit
 
 SWITCH_INTERVAL_S = 20e-6  # GIL hand-over bound in the RT process (Python's: 5 ms); see DAEMON.md sec. 8
 

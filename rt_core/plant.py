@@ -88,7 +88,7 @@ class PlantError(RuntimeError):
     """A plant that cannot be configured, opened or used: the message says what to change."""
 
 
-# The arguments of the daemon's inject_fault command a fault may read (rt_core.protocol's schema).
+# The arguments of the daemon's inject_fault command a fault may read (wire.protocol's schema).
 FAULT_ARGS = ("joint", "counts", "cycles", "force", "stall_us")
 
 

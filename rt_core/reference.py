@@ -14,6 +14,9 @@ import time
 import numpy as np
 from numpy.typing import ArrayLike
 
+from model.arm import bias_k, mass_k, pack_model
+from model.jit import njit
+from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core.control import (
     FRICTION_EPS,
     O_SIZE,
@@ -23,9 +26,6 @@ from rt_core.control import (
     pack_controller,
     preset,
 )
-from rt_core.jit import njit
-from rt_core.model import bias_k, mass_k, pack_model
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
 
 # state order x = [th1, dth1, th2, dth2, d1, dd1, d2, dd2], z = [th1, th2]
 _TH = (0, 2)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from rt_core.params import ItbotParams
+from model.params import ItbotParams
 from rt_core.plant import FAULT_BRAKE
 from rt_core.trajectory import START_TOL
 

@@ -21,11 +21,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from model.arm import forward_kinematics, rest_pose
+from model.params import ItbotParams
 from rt_core import trajectory as tr
-from rt_core.model import forward_kinematics, rest_pose
-from rt_core.params import ItbotParams
-from rt_core.taskspec import MAX_POINTS, ParamSpec, TaskError
 from rt_core.trajectory import Trajectory, TrajectoryError
+from wire.taskspec import MAX_POINTS, ParamSpec, TaskError
 
 _SAME_POINT = 1e-9
 """A task's first sample within this (rad) of q_start needs no approach move."""

@@ -48,9 +48,9 @@ from typing import Any
 
 import numpy as np
 
-from rt_core.jit import njit
-from rt_core.model import fk_k, jacobian_k, mass_k, solve_mass_k
-from rt_core.params import ItbotParams
+from model.arm import fk_k, jacobian_k, mass_k, solve_mass_k
+from model.jit import njit
+from model.params import ItbotParams
 
 THERAPY_MODES = ("passive", "assist", "resistive")
 """Mode names by code (`TH_PASSIVE` ...). Free-drive ("free" at the HMI) is the daemon's FREE_DRIVE
@@ -84,7 +84,7 @@ TW_SIZE = 7
 
 
 def _bounded(default: float, unit: str, lo: float, hi: float, source: str) -> Any:
-    """A dataclass field with its unit, source (as `rt_core.params.param_field`) and the range
+    """A dataclass field with its unit, source (as `model.params.param_field`) and the range
     [lo, hi] a configuration may set."""
     return field(default=default, metadata={"unit": unit, "source": f"{source}; allowed {lo:g}-{hi:g} {unit}",
                                             "lo": lo, "hi": hi})

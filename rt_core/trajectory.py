@@ -7,7 +7,7 @@ by `validate`, while the robot is still standing.
 
 Generators return a frozen `Trajectory` on the grid t = k * params.timing.rt_dt, k = 0..N-1 (both ends
 included). Joint-space and Cartesian moves are quintic (minimum-jerk) polynomials; Cartesian ones are
-mapped through `rt_core.model` IK with a fixed elbow branch: q = IK(x), dq = J^-1 dx,
+mapped through `model.arm` IK with a fixed elbow branch: q = IK(x), dq = J^-1 dx,
 ddq = J^-1 (ddx - dJ dq). `concatenate` joins segments whose position and velocity meet, and keeps
 a record of the phases (which samples were planned in which space) for validation and display.
 """
@@ -21,9 +21,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike
 
-from rt_core.jit import njit
-from rt_core.model import UnreachableError, fk_k, inverse_kinematics, jacobian_k, pack_model
-from rt_core.params import ItbotParams
+from model.arm import UnreachableError, fk_k, inverse_kinematics, jacobian_k, pack_model
+from model.jit import njit
+from model.params import ItbotParams
 
 # Columns of ref_array(): the per-cycle reference sample the compiled RT step reads.
 REF_Q1, REF_DQ1, REF_DDQ1, REF_Q2, REF_DQ2, REF_DDQ2 = range(6)

@@ -5,13 +5,13 @@ daemon's loop does, without threads, sockets or pacing."""
 import numpy as np
 
 from drivers.virtual import VirtualPlant
+from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core import cycle as C
 from rt_core.control import ControllerConfig
-from rt_core.params import DEFAULT_PARAMS, with_overrides
-from rt_core.protocol import MODE_ENABLED, MODE_FAULT
 from rt_core.safety import SafetyConfig
 from rt_core.tasks import build_task
 from rt_core.telemetry import T_QHAT1, T_QREF1, T_QTRUE1
+from wire.state import MODE_ENABLED, MODE_FAULT
 
 START = (0.3324, 1.1040)  # rad: near the simple task's start point
 MOUNTINGS = {"vertical": DEFAULT_PARAMS,

@@ -1,22 +1,29 @@
 """The package layering of docs/ARCHITECTURE.md, checked on the source (every import, even lazy ones
-inside functions): rt_core at the bottom, fpga_sim on rt_core, drivers on both, hmi on the wire
-protocol only (plus the compile-free rt_core.taskspec and rt_core.worker), itbot on everything. A
-cycle or a shortcut across tiers fails here."""
+inside functions) with no exception list: `model` and `wire` at the bottom, the RT tier `rt_core` and
+the FPGA emulation `fpga_sim` on `model` (and `wire` for the codes they share), `drivers` on both,
+the daemon service `rtd` on `rt_core`, `hmi` on `wire` only, `itbot` on everything. A cycle or a
+shortcut across tiers fails here, and so does a cycle module that pulls in the network stack."""
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = ("rt_core", "fpga_sim", "drivers", "hmi", "itbot")
+PACKAGES = ("model", "wire", "rt_core", "fpga_sim", "drivers", "rtd", "hmi", "itbot")
 ALLOWED = {
-    "rt_core": {"rt_core"},
-    "fpga_sim": {"rt_core", "fpga_sim"},
-    "drivers": {"rt_core", "fpga_sim", "drivers"},
-    "hmi": {"hmi", "rt_core.protocol", "rt_core.taskspec", "rt_core.worker"},
+    "model": {"model"},
+    "wire": {"wire"},
+    "rt_core": {"model", "wire", "rt_core"},
+    "fpga_sim": {"model", "wire", "fpga_sim"},
+    "drivers": {"model", "wire", "rt_core", "fpga_sim", "drivers"},
+    "rtd": {"model", "wire", "rt_core", "rtd"},
+    "hmi": {"wire", "hmi"},
     "itbot": set(PACKAGES),
 }
+LEVEL = {"model": 0, "wire": 0, "rt_core": 1, "fpga_sim": 1, "drivers": 2, "rtd": 2, "hmi": 1, "itbot": 3}
 
 
 def imports_of(path: Path) -> set[str]:
@@ -26,12 +33,7 @@ def imports_of(path: Path) -> set[str]:
             names.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             names.add(node.module)
-            names.update(f"{node.module}.{alias.name}" for alias in node.names)
-    return {n for n in names if n.split(".")[0] in PACKAGES}
-
-
-def allowed(package: str, name: str) -> bool:
-    return any(name == rule or name.startswith(rule + ".") for rule in ALLOWED[package])
+    return names
 
 
 @pytest.mark.parametrize("package", PACKAGES)
@@ -39,16 +41,43 @@ def test_package_imports_follow_the_layering(package):
     bad = []
     for path in sorted((ROOT / package).rglob("*.py")):
         for name in imports_of(path):
-            if not allowed(package, name):
+            top = name.split(".")[0]
+            if top in PACKAGES and top not in ALLOWED[package]:
                 bad.append(f"{path.relative_to(ROOT)} imports {name}")
     assert not bad, "\n".join(bad)
 
 
 def test_the_rules_are_acyclic():
-    """rt_core < fpga_sim < drivers < itbot; hmi beside them on the protocol only."""
-    order = {"rt_core": 0, "fpga_sim": 1, "drivers": 2, "itbot": 3}
+    """Each package depends only on packages strictly below it (or itself)."""
     for pkg, deps in ALLOWED.items():
-        for dep in deps:
-            top = dep.split(".")[0]
-            if pkg in order and top in order:
-                assert order[top] <= order[pkg], (pkg, dep)
+        for dep in deps - {pkg}:
+            assert LEVEL[dep] < LEVEL[pkg], (pkg, dep)
+
+
+@pytest.mark.parametrize("package", ["model", "wire", "rt_core"])
+def test_the_lower_tiers_import_no_network_stack(package):
+    """No module of the model, the wire contract's codes or the RT tier imports zmq (and only `wire`
+    may import msgpack, which is its encoding): found on the source, lazy imports included."""
+    forbidden = {"zmq"} | ({"msgpack"} if package != "wire" else set())
+    bad = [f"{path.relative_to(ROOT)} imports {name}" for path in sorted((ROOT / package).rglob("*.py"))
+           for name in imports_of(path) if name.split(".")[0] in forbidden]
+    assert not bad, "\n".join(bad)
+
+
+def loaded_by(modules: str, watched: tuple[str, ...]) -> list[str]:
+    """Which of `watched` a fresh interpreter has loaded after importing `modules` (comma-separated)."""
+    code = f"import sys\nimport {modules}\nprint(','.join(m for m in {watched!r} if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return [m for m in out.stdout.strip().split(",") if m]
+
+
+def test_the_compiled_cycle_loads_no_network_stack():
+    """rt_core.cycle, with everything it pulls in, loads neither zmq nor msgpack."""
+    assert loaded_by("rt_core.cycle", ("zmq", "msgpack")) == []
+
+
+def test_the_hmi_loads_no_numerics_and_no_lower_tier():
+    """The HMI runs on machines without numba: its modules load neither numba nor a tier below `wire`."""
+    hmi = "hmi.client, hmi.telemetry, hmi.recording, hmi.schemas, hmi.teach, hmi.units, hmi.session"
+    assert loaded_by(hmi, ("numba", "model", "rt_core", "rtd", "fpga_sim", "drivers")) == []

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from drivers import CHECKED_TYPES, PLANTS, Option, check_options, open_plant, plant_class
-from rt_core.actuation import hall_angle_k
-from rt_core.params import DEFAULT_PARAMS
+from model.actuation import hall_angle_k
+from model.params import DEFAULT_PARAMS
 from rt_core.plant import SENS_COUNT1, SENS_FRESH, SENS_Q1, Fault, PlantError, new_sensors
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,11 +13,10 @@ import math
 import numpy as np
 import pytest
 
+from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core import cycle as C
 from rt_core.control import O_DQHAT, O_INNOV, O_QHAT, O_SAT, O_SIZE
-from rt_core.params import DEFAULT_PARAMS, with_overrides
 from rt_core.plant import SENS_FAULT, SENS_FRESH, SENS_Q1, SENS_STATUS1, STATUS_OPERATION_ENABLED, new_sensors
-from rt_core.protocol import MODE_ENABLED, MODE_FAULT
 from rt_core.safety import (
     F_DEADLINE,
     F_FOLLOWING,
@@ -48,6 +47,7 @@ from rt_core.safety import (
     SafetyConfig,
     pack_limits,
 )
+from wire.state import MODE_ENABLED, MODE_FAULT
 
 P = with_overrides(DEFAULT_PARAMS, {"robot": {"dq1_max": 2.5, "dq2_max": 2.0}})  # per-joint speed limits
 S = SafetyConfig(position_margin=0.05, velocity_margin=0.4, following_error=0.05, innovation_counts=25,

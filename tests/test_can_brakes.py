@@ -23,10 +23,10 @@ from drivers.can.dictionary import find
 from drivers.can.plant import CanPlant
 from drivers.can.zb12 import Zb12Config, Zb12Plant
 from fpga_sim.drive import X_BRAKE1
+from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core import cycle as C
-from rt_core.params import DEFAULT_PARAMS, with_overrides
 from rt_core.plant import PlantError
-from rt_core.protocol import MODE_ENABLED, MODE_ESTOP, MODE_IDLE
+from wire.state import MODE_ENABLED, MODE_ESTOP, MODE_IDLE
 
 RELAXED = dict(master_heartbeat_ms=100, drive_heartbeat_ms=100, heartbeat_timeout_ms=1000,
                drive_consumer_ms=1000)

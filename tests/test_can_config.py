@@ -20,7 +20,7 @@ from drivers.can.config import (
     frame_bits,
     load_can_config,
 )
-from rt_core.params import DEFAULT_PARAMS
+from model.params import DEFAULT_PARAMS
 from rt_core.plant import PlantError
 
 # ---------------------------------------------------------------- budget

@@ -20,7 +20,7 @@ from drivers.can.config import default_can_config
 from drivers.can.dictionary import import_xdd, load_dictionary
 from drivers.can.plant import CAN_FAULT_EMCY, CanPlant
 from drivers.can.virtual_drive import EPOS4_DICTIONARY, VirtualDrives
-from rt_core.params import DEFAULT_PARAMS, with_overrides
+from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core.plant import (
     BRAKE_ENGAGED,
     BRAKE_RELEASED,

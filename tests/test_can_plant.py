@@ -24,8 +24,8 @@ from drivers.can.plant import (
     CAN_FAULT_NMT,
     CAN_FAULT_TPDO_MISSING,
 )
-from rt_core.model import gravity
-from rt_core.params import DEFAULT_PARAMS, with_overrides
+from model.arm import gravity
+from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core.plant import (
     EFFORT_TORQUE,
     FAULT_DRIVE,

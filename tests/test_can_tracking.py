@@ -12,8 +12,8 @@ import numpy as np
 
 from drivers import open_plant
 from drivers.can.config import default_can_config
+from model.params import DEFAULT_PARAMS
 from rt_core.control import O_SIZE, O_TAU, TUNED, control_step, new_controller_state, pack_controller
-from rt_core.params import DEFAULT_PARAMS
 from rt_core.plant import SENS_FAULT, SENS_FRESH, SENS_Q1, SENS_TRUE_Q1, new_sensors
 from rt_core.tasks import build_task
 from rt_core.trajectory import REF_Q1, REF_Q2

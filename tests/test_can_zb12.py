@@ -18,8 +18,8 @@ from drivers.can.config import CanConfigError, default_can_config
 from drivers.can.master import CAN_FAULT_DRIVE
 from drivers.can.virtual_io import Zb12Rig
 from drivers.can.zb12 import ENCODER_DICTIONARY, IO_DICTIONARY, Zb12Config, Zb12Plant
-from rt_core.actuation import pack_actuation, torque_to_current_k
-from rt_core.params import DEFAULT_PARAMS
+from model.actuation import pack_actuation, torque_to_current_k
+from model.params import DEFAULT_PARAMS
 from rt_core.plant import (
     EFFORT_CURRENT,
     FAULT_DRIVE,

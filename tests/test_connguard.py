@@ -1,4 +1,4 @@
-"""The connection guard's cap under a flood (rt_core.connguard): which connections it cuts, and that
+"""The connection guard's cap under a flood (rtd.connguard): which connections it cuts, and that
 a client connecting during a flood beyond the cap keeps its connection and is answered. Counts and
 orders only: the request budget's clock stands still, so what it admits is its arithmetic."""
 
@@ -6,13 +6,13 @@ import time
 
 import msgpack
 import zmq
-from rtd import req_socket
+from daemon_process import req_socket
 from zmq.utils.monitor import recv_monitor_message
 
-from rt_core import protocol as P
-from rt_core.connguard import NEW_GRACE_S, ConnectionGuard, _Connection, cut_order
-from rt_core.security import RequestBudget
-from rt_core.server import CommandServer
+from rtd.connguard import NEW_GRACE_S, ConnectionGuard, _Connection, cut_order
+from rtd.security import RequestBudget
+from rtd.server import CommandServer
+from wire import protocol as P
 
 
 def test_beyond_the_cap_idle_then_refused_then_young_then_the_newest_go_first():

@@ -10,8 +10,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from model.actuation import A_TAUMAX1, pack_actuation
+from model.arm import (
+    forward_dynamics,
+    forward_dynamics_k,
+    inverse_dynamics,
+    mass_matrix,
+    pack_model,
+    reflected_inertia,
+)
+from model.jit import njit
+from model.params import DEFAULT_PARAMS
 from rt_core import dfk
-from rt_core.actuation import A_TAUMAX1, pack_actuation
 from rt_core.control import (
     FRICTION_EPS,
     K_AD,
@@ -39,16 +49,6 @@ from rt_core.control import (
     pack_controller,
     preset,
 )
-from rt_core.jit import njit
-from rt_core.model import (
-    forward_dynamics,
-    forward_dynamics_k,
-    inverse_dynamics,
-    mass_matrix,
-    pack_model,
-    reflected_inertia,
-)
-from rt_core.params import DEFAULT_PARAMS
 from rt_core.reference import ReferenceController, discretise, disturbance_response, extended_model
 
 DT = DEFAULT_PARAMS.timing.rt_dt
@@ -544,7 +544,7 @@ def test_gains_are_checked_against_the_real_sampling_period():
     """kd rt_dt <= 1 and sqrt(kp) rt_dt <= 0.1 (KD_MAX and KP_MAX at 1 kHz): the shipped presets pass
     up to the 10 ms the parameters allow; larger gains at a slow period are refused, in the daemon's
     configuration and in a command."""
-    from rt_core.daemon_config import ConfigError, parse_config
+    from rtd.config import ConfigError, parse_config
 
     for config in PRESETS.values():
         config.check_period(10e-3)  # every preset

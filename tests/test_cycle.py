@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
+from model.params import DEFAULT_PARAMS
 from rt_core import cycle as C
 from rt_core.control import K_KP, O_DQHAT, O_QHAT, ControllerConfig
 from rt_core.dfk import S_X
-from rt_core.params import DEFAULT_PARAMS
 from rt_core.plant import (
     EFFORT_CURRENT,
     SENS_COUNT1,
@@ -25,7 +25,6 @@ from rt_core.plant import (
     STATUS_FAULT,
     STATUS_OPERATION_ENABLED,
 )
-from rt_core.protocol import MODE_ENABLED, MODE_ESTOP, MODE_FAULT, MODE_IDLE, MODE_RUNNING, MODE_STOPPING
 from rt_core.safety import (
     F_DEADLINE,
     F_ESTIMATOR,
@@ -50,6 +49,7 @@ from rt_core.safety import (
 from rt_core.tasks import build_task
 from rt_core.telemetry import T_FAULT, T_MODE, T_TAU1
 from rt_core.trajectory import min_jerk_joint
+from wire.state import MODE_ENABLED, MODE_ESTOP, MODE_FAULT, MODE_IDLE, MODE_RUNNING, MODE_STOPPING
 
 P = DEFAULT_PARAMS
 DT = P.timing.rt_dt
@@ -781,7 +781,7 @@ def test_set_controller_is_refused_while_running():
 
 
 def test_the_cycle_does_not_allocate():
-    """The kernels compile without Numba's runtime (rt_core.jit): a call from Python boxes no MemInfo
+    """The kernels compile without Numba's runtime (model.jit): a call from Python boxes no MemInfo
     and nothing inside the cycle can allocate, so the runtime's allocation count stays still through
     600 cycles, a command, a smooth-stop plan, the stop and the hold."""
     from numba.core.runtime import _nrt_python, rtsys
@@ -831,7 +831,7 @@ def test_safety_config_unknown_key():
 
 def _in_mode(mode):
     """A harness in `mode` (IDLE, ENABLED, RUNNING, STOPPING, FAULT, ESTOP, FREE_DRIVE), at rest."""
-    from rt_core.protocol import MODE_FREE_DRIVE
+    from wire.state import MODE_FREE_DRIVE
 
     h = Harness(SafetyConfig(**LOOSE))
     h.settle()
@@ -862,7 +862,7 @@ def _in_mode(mode):
 def test_the_command_mode_table_is_what_the_cycle_enforces():
     """CMD_MODES (which the daemon quotes in refusals) against the cycle itself: every command in
     every mode is refused with INVALID_STATE exactly where the table says it is not accepted."""
-    from rt_core.protocol import MODE_FREE_DRIVE, MODE_NAMES
+    from wire.state import MODE_FREE_DRIVE, MODE_NAMES
 
     modes = (MODE_IDLE, MODE_ENABLED, MODE_RUNNING, MODE_STOPPING, MODE_FAULT, MODE_ESTOP, MODE_FREE_DRIVE)
     assert set(modes) == set(MODE_NAMES)

@@ -3,7 +3,7 @@
 The arm is mounted horizontally here so that it stays where it is while the drives are off (with the
 default vertical mounting it falls in IDLE, which tests/test_cycle.py covers); the deadline and
 silence limits are raised because this shared machine stalls processes for tens of ms at times, and
-those checks are tested exactly in tests/test_cycle.py. The helpers live in tests/rtd.py.
+those checks are tested exactly in tests/test_cycle.py. The helpers live in tests/daemon_process.py.
 """
 
 import math
@@ -22,7 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from rtd import (
+from daemon_process import (
     FPGA_SAFETY,
     MODE,
     PHYSICS,
@@ -36,14 +36,14 @@ from rtd import (
 )
 
 from drivers.virtual import VirtualPlant
+from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core import cycle as C
 from rt_core.control import preset
-from rt_core.daemon import RtDaemon
-from rt_core.daemon_config import DaemonConfig, SecurityConfig
-from rt_core.params import DEFAULT_PARAMS, with_overrides
 from rt_core.plant import FAULT_DRIVE, RECOVERY_DONE, RECOVERY_FAILED, RECOVERY_RUNNING, SENS_FAULT, Recovery
-from rt_core.protocol import Request, decode_reply, encode_request
 from rt_core.safety import SafetyConfig
+from rtd.config import DaemonConfig, SecurityConfig
+from rtd.daemon import RtDaemon
+from wire.protocol import Request, decode_reply, encode_request
 
 pytestmark = pytest.mark.slow
 

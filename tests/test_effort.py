@@ -15,12 +15,12 @@ from closed_loop import Loop
 
 import itbot.sim as sim
 from itbot import scenarios
+from model.arm import jacobian, mass_matrix, pack_model, reflected_inertia
+from model.interaction import interaction_preset, pack_interaction
+from model.params import DEFAULT_PARAMS
 from rt_core import control, effort
 from rt_core import cycle as C
 from rt_core.dfk import covariance_matrix
-from rt_core.interaction import interaction_preset, pack_interaction
-from rt_core.model import jacobian, mass_matrix, pack_model, reflected_inertia
-from rt_core.params import DEFAULT_PARAMS
 from rt_core.telemetry import T_FP1, T_FX, T_QTRUE1, T_TAUP1
 
 SKIP = 500  # the filter's first 0.5 s: start-up, not tracking
@@ -142,8 +142,8 @@ def test_identify_from_a_recording_and_the_daemon_config_takes_it(tmp_path, caps
     from test_session import write_state_mcap
 
     from itbot.cli import main
-    from rt_core.daemon_config import ConfigError, parse_config
-    from rt_core.model import P_G1, P_G2
+    from model.arm import P_G1, P_G2
+    from rtd.config import ConfigError, parse_config
 
     unloaded = _run("repetitive-task", 1.2, None)
     path = tmp_path / "unloaded.mcap"
@@ -170,7 +170,7 @@ def test_a_hand_pushing_in_a_hold_and_in_free_drive_is_measured():
     """A constant 3 N / -2 N push on the handle (the virtual plant's hand): held by the ENABLED hold,
     then moving the arm in free-drive (whose reference cancels the disturbance compensation); the
     estimate reads the push in both."""
-    from rt_core.protocol import MODE_FREE_DRIVE
+    from wire.state import MODE_FREE_DRIVE
 
     loop = Loop("vertical", "none", q0=None)
     loop.step(200)

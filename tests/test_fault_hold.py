@@ -14,11 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_cycle import LOOSE, Harness
 
+from model.params import DEFAULT_PARAMS
 from rt_core import cycle as C
-from rt_core.daemon_config import ConfigError, parse_config
-from rt_core.params import DEFAULT_PARAMS
 from rt_core.plant import SENS_FAULT, SENS_Q1
-from rt_core.protocol import MODE_ENABLED, MODE_ESTOP, MODE_FAULT, MODE_IDLE, MODE_NAMES, MODE_STOPPING
 from rt_core.safety import (
     F_FOLLOWING,
     F_HEARTBEAT,
@@ -29,6 +27,8 @@ from rt_core.safety import (
     pack_limits,
 )
 from rt_core.telemetry import T_DDQREF1, T_DQREF1, T_MODE, T_QREF1, T_QTRUE1, T_TAU1
+from rtd.config import ConfigError, parse_config
+from wire.state import MODE_ENABLED, MODE_ESTOP, MODE_FAULT, MODE_IDLE, MODE_NAMES, MODE_STOPPING
 
 HOLD_HEARTBEAT = SafetyConfig(hold_faults=("HEARTBEAT_LOST",))
 

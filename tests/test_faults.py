@@ -22,7 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from rtd import FPGA_SAFETY, MODE, PHYSICS, TASK, Daemon, assert_gap_free, plant_children, running
+from daemon_process import FPGA_SAFETY, MODE, PHYSICS, TASK, Daemon, assert_gap_free, plant_children, running
 
 from drivers.can.plant import (
     CAN_FAULT_BUS_OFF,
@@ -34,7 +34,7 @@ from drivers.can.plant import (
 from drivers.virtual import VirtualPlant
 from hmi.client import Heartbeat
 from hmi.recording import check_continuity, read_recording
-from rt_core.daemon import DAEMON_FAULTS
+from rtd.daemon import DAEMON_FAULTS
 
 pytestmark = pytest.mark.slow
 

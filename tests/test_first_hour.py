@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from closed_loop import Loop
 
+from model.arm import rest_pose
 from rt_core import cycle as C
-from rt_core.model import rest_pose
 from rt_core.plant import SENS_TRUE_DQ1
-from rt_core.protocol import MODE_ENABLED, MODE_ESTOP, MODE_IDLE, MODE_RUNNING
 from rt_core.telemetry import T_QREF1, T_QTRUE1
+from wire.state import MODE_ENABLED, MODE_ESTOP, MODE_IDLE, MODE_RUNNING
 
 CYCLE = 1e-3  # s: the default RT period
 
@@ -84,8 +84,8 @@ POSES = {  # reachable poses inside the soft limits (elbow up, the simple task's
 def test_a_task_starts_from_reachable_poses_via_its_approach():
     """From each pose the simple task succeeds: an approach phase first (joint space, slow, inward:
     the handle never goes further outside the workspace than where it started), then the task."""
-    from rt_core.model import forward_kinematics
-    from rt_core.params import DEFAULT_PARAMS
+    from model.arm import forward_kinematics
+    from model.params import DEFAULT_PARAMS
 
     r = DEFAULT_PARAMS.robot
     for what, q0 in POSES.items():
@@ -172,7 +172,7 @@ def test_recovery_commands_and_refusals_that_name_the_fix_on_a_real_daemon(tmp_p
     limits at start-up, what status says, the refusal that names the command, enable --recovery,
     an outward jog refused, home, move (Cartesian), jog, then reset --pose rest in IDLE and after
     an e-stop."""
-    from rtd import Daemon
+    from daemon_process import Daemon
 
     d = Daemon(tmp_path, q0=(1.75, 1.0))
     try:
@@ -229,7 +229,7 @@ def test_recovery_commands_and_refusals_that_name_the_fix_on_a_real_daemon(tmp_p
 
 def free_drive(loop):
     """The default machine enabled at rest, then in free-drive."""
-    from rt_core.protocol import MODE_FREE_DRIVE
+    from wire.state import MODE_FREE_DRIVE
 
     loop.step(200)
     loop.command(C.CMD_ENABLE)
@@ -242,10 +242,10 @@ def test_free_drive_holds_gravity_yields_to_a_hand_and_keeps_the_limits():
     """Done-when of issue 13: in free-drive the vertical arm does not sag (gravity held within 2 mrad
     at rest), a 5 N push moves the handle, the workspace floor stops a push down, and the speed
     limit holds the arm back under a hard push."""
-    from rt_core.model import forward_kinematics
-    from rt_core.params import DEFAULT_PARAMS
-    from rt_core.protocol import MODE_FREE_DRIVE
+    from model.arm import forward_kinematics
+    from model.params import DEFAULT_PARAMS
     from rt_core.safety import SafetyConfig
+    from wire.state import MODE_FREE_DRIVE
 
     loop = Loop("vertical", "none", q0=None)
     free_drive(loop)
@@ -335,7 +335,7 @@ def test_a_taught_motion_replays_as_it_was_taught(seconds, peak):
     in the teaching as in each replay); the conditioned path keeps its tolerance to every sample and
     is within a count of the taught arm (docs/STATE_MACHINE.md "Teach and replay")."""
     from hmi.teach import task_spec
-    from rt_core.params import DEFAULT_PARAMS
+    from model.params import DEFAULT_PARAMS
 
     rpc = DEFAULT_PARAMS.joint1.rad_per_count
     loop = Loop("vertical", "none", q0=None)
@@ -376,7 +376,7 @@ def test_teach_and_replay_from_the_command_line(tmp_path, capsys):
     import threading
     import time
 
-    from rtd import CONFIG, Daemon
+    from daemon_process import CONFIG, Daemon
 
     from itbot.cli import main
 

@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from numba.core.runtime import _nrt_python, rtsys
 
 import fpga_sim as fs
-from rt_core import model
-from rt_core.params import DEFAULT_PARAMS
+from model import arm as model
+from model.params import DEFAULT_PARAMS
 
 P0 = DEFAULT_PARAMS
 # One substep per call, so that a test sees every 50 us sample.

@@ -15,13 +15,13 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from daemon_process import PHYSICS, Daemon, assert_gap_free
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from rtd import PHYSICS, Daemon, assert_gap_free
 
 from drivers import PLANTS, plant_class
-from rt_core.daemon import DAEMON_FAULTS
-from rt_core.protocol import COMMANDS, ERROR_CODES, MAX_REQUEST_BYTES, decode_reply
+from rtd.daemon import DAEMON_FAULTS
+from wire.protocol import COMMANDS, ERROR_CODES, MAX_REQUEST_BYTES, decode_reply
 
 pytestmark = pytest.mark.slow
 

@@ -11,7 +11,7 @@ from test_hmi_client import FakeDaemon, free_endpoint
 
 from hmi.tasks import TaskParamError, check_task, parse_assignments
 from itbot.cli import main
-from rt_core import protocol as P
+from wire import state as S
 
 
 @pytest.fixture
@@ -47,7 +47,7 @@ def test_state_changes_and_exit_status(fake, capsys):
     assert hmi(fake, "stop") == 0
     assert hmi(fake, "estop", "--reason", "test", "--json") == 0
     assert json.loads(capsys.readouterr().out.splitlines()[-1])["mode"] == "ESTOP"
-    assert hmi(fake, "reset") == 0 and fake.mode == P.MODE_IDLE
+    assert hmi(fake, "reset") == 0 and fake.mode == S.MODE_IDLE
     start = next(r for r in fake.requests if r.cmd == "start")
     assert start.args == {"task": "simple", "params": {"move_time": 2.5, "elbow": "+1"}}  # typed
 
@@ -78,7 +78,7 @@ def test_invalid_task_parameters_are_refused_before_start(fake, capsys, params, 
     assert hmi(fake, "run", task, *params) == 2
     err = capsys.readouterr().err
     assert message in err, err
-    assert "start" not in fake.cmds() and fake.mode == P.MODE_ENABLED  # nothing was sent, nothing moved
+    assert "start" not in fake.cmds() and fake.mode == S.MODE_ENABLED  # nothing was sent, nothing moved
 
 
 def test_unknown_task_and_whole_numbers(fake, capsys):
@@ -135,9 +135,9 @@ def test_hmi_cli_loads_no_numba(fake):
 
 def test_status_text_says_what_is_happening_and_what_to_type():
     """`itbot hmi status` on a status as the daemon sends it: the brakes, the arm against its limits,
-    the task's phase, and a now / next pair per notice (the daemon's, rt_core.guidance)."""
+    the task's phase, and a now / next pair per notice (the daemon's, rtd.guidance)."""
     from itbot.commands.hmi import _status_text
-    from rt_core.guidance import notices
+    from rtd.guidance import notices
 
     st = {"mode": "RUNNING", "mode_code": 2, "task": "simple", "task_phase": "approach",
           "brake": {"state": "released"}, "estimator_ready": True,

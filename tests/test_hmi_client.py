@@ -1,6 +1,6 @@
 """HMI client library against a fake daemon speaking the wire protocol (pyzmq, no numba).
 
-`FakeDaemon` is the test double the other HMI tests import: `rt_core.server.CommandServer` with a
+`FakeDaemon` is the test double the other HMI tests import: `rtd.server.CommandServer` with a
 small state machine as its handler, and a PUB socket streaming "itbot/state" batches (about 1 kHz,
 batches of 5) and "itbot/status" (10 Hz) in a thread; q follows q_ref, which moves while RUNNING.
 """
@@ -19,8 +19,9 @@ import zmq
 
 from hmi.client import NO_REPLY, Client, DaemonError, Heartbeat, NoDaemonError
 from hmi.telemetry import TelemetrySubscriber
-from rt_core import protocol as P
-from rt_core.server import CommandRejected, CommandServer
+from rtd.server import CommandRejected, CommandServer
+from wire import protocol as P
+from wire import state as S
 
 CATALOG = {"tasks": {
     "simple": {"description": "out and back", "limits_lifted": False, "params": {
@@ -42,7 +43,7 @@ class FakeDaemon:
 
     def __init__(self, rate_hz: float = 1000.0, drop: range | None = None, task_duration: float = 0.5,
                  telemetry: bool = True) -> None:
-        self.mode = P.MODE_IDLE
+        self.mode = S.MODE_IDLE
         self.task: str | None = None
         self.requests: list[P.Request] = []
         self.delay = 0.0  # seconds the handler sleeps: a stuck daemon
@@ -73,7 +74,7 @@ class FakeDaemon:
 
     def _expect(self, cmd: str) -> None:
         if self.mode not in P.COMMANDS[cmd].modes:
-            raise CommandRejected(P.INVALID_STATE, f"{cmd} not accepted in mode {P.MODE_NAMES[self.mode]}")
+            raise CommandRejected(P.INVALID_STATE, f"{cmd} not accepted in mode {S.MODE_NAMES[self.mode]}")
 
     def handle(self, request: P.Request) -> object:
         self.requests.append(request)
@@ -88,33 +89,33 @@ class FakeDaemon:
             return {"protocol": 1, "params": {"robot": {"l1": 0.30, "l2": 0.25}}, "controller": {},
                     "tasks": CATALOG, "endpoints": {}, "limits": {"max_request_bytes": 65536}}
         if cmd == "estop":
-            self.mode, self.task = P.MODE_ESTOP, None
+            self.mode, self.task = S.MODE_ESTOP, None
             return {"mode": "ESTOP"}
         self._expect(cmd)
         if cmd == "enable":
-            self.mode = P.MODE_ENABLED
+            self.mode = S.MODE_ENABLED
         elif cmd == "disable":
-            self.mode = P.MODE_IDLE
+            self.mode = S.MODE_IDLE
         elif cmd == "reset":
-            self.mode = P.MODE_IDLE
+            self.mode = S.MODE_IDLE
         elif cmd == "stop":
-            self.mode, self.task = P.MODE_ENABLED, None
+            self.mode, self.task = S.MODE_ENABLED, None
         elif cmd == "start":
             if args["task"] not in CATALOG["tasks"]:
                 raise CommandRejected(P.BAD_ARGS, f"unknown task {args['task']!r}")
             bad = [k for k in args.get("params", {}) if k not in CATALOG["tasks"][args["task"]]["params"]]
             if bad:
                 raise CommandRejected(P.BAD_ARGS, f"unknown parameter {bad[0]!r}")
-            self.mode, self.task, self.task_t0 = P.MODE_RUNNING, args["task"], time.monotonic()
+            self.mode, self.task, self.task_t0 = S.MODE_RUNNING, args["task"], time.monotonic()
             return {"mode": "RUNNING", "task": self.task, "duration": self.task_duration}
         elif cmd == "set_gains":
             return {"kp": args.get("kp", [10.0, 10.0]), "kd": args.get("kd", [50.0, 50.0])}
         elif cmd == "set_controller":
             return {"kind": args["kind"], "preset": args.get("preset", "tuned")}
-        return {"mode": P.MODE_NAMES[self.mode]}
+        return {"mode": S.MODE_NAMES[self.mode]}
 
     def snapshot(self) -> dict:
-        return {"t": time.monotonic() - self.t0, "mode": P.MODE_NAMES[self.mode], "mode_code": self.mode,
+        return {"t": time.monotonic() - self.t0, "mode": S.MODE_NAMES[self.mode], "mode_code": self.mode,
                 "faults": [], "controller": "fbc_dfk", "task": self.task,
                 "loop": {"cycles": 1000, "missed": 0, "late_max_us": 12.5}}
 
@@ -122,10 +123,10 @@ class FakeDaemon:
     def sample(self, seq: int) -> dict:
         t = seq / 1000.0
         ref = list(self.q)
-        if self.mode == P.MODE_RUNNING:
+        if self.mode == S.MODE_RUNNING:
             phase = time.monotonic() - self.task_t0
             if phase >= self.task_duration:
-                self.mode, self.task = P.MODE_ENABLED, None
+                self.mode, self.task = S.MODE_ENABLED, None
             ref = [self.q[0] + 0.2 * math.sin(phase), self.q[1]]
         q = [ref[0] - 0.001, ref[1] + 0.0005]
         x = [0.3 * math.cos(q[0]), 0.25 + 0.1 * math.sin(q[0])]
@@ -225,7 +226,7 @@ def test_error_replies_raise_daemon_error_with_code_and_message(fake):
         with pytest.raises(DaemonError) as info:
             c.start("simple", bogus=1)
         assert info.value.code == P.BAD_ARGS and "bogus" in info.value.message
-        assert fake.mode == P.MODE_ENABLED
+        assert fake.mode == S.MODE_ENABLED
 
 
 def test_one_method_per_command_sends_the_protocol_request(fake):

@@ -18,7 +18,7 @@ import pytest
 from hmi.launch import DaemonProcess
 from hmi.recording import check_continuity, read_recording
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("rt_core.daemon") is None,
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("rtd.daemon") is None,
                                 reason="the RT daemon is not part of this build")
 SHORT = ["-p", "move_time=1.0", "-p", "dwell=0.2"]  # a few seconds of task instead of about ten
 

@@ -21,7 +21,7 @@ from hmi.recording import check_continuity, read_recording, record
 from hmi.tasks import reach_of
 from itbot.cli import main
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("rt_core.daemon") is None,
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("rtd.daemon") is None,
                                 reason="the RT daemon is not part of this build")
 REST_Q0 = "[0.331812, 1.104031]"  # rad: the handle at (0.15, 0.25) m, where the tasks start
 

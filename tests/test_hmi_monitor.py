@@ -19,7 +19,7 @@ import pytest
 from test_hmi_client import FakeDaemon
 
 from hmi.monitor import MonitorView, render
-from rt_core import protocol as P
+from wire import state as S
 
 CSI = re.compile(r"\x1b\[([?0-9;]*)([@-~])")
 
@@ -172,7 +172,7 @@ def fake():
 
 
 def test_monitor_renders_mode_values_and_quits_on_q(fake):
-    fake.mode = P.MODE_ENABLED
+    fake.mode = S.MODE_ENABLED
     mon = PtyMonitor(fake.endpoint, fake.telemetry_endpoint)
     try:
         mon.wait_for("MODE ENABLED")
@@ -195,14 +195,14 @@ def test_monitor_renders_mode_values_and_quits_on_q(fake):
 
 def test_estop_key_works_with_the_telemetry_stream_down():
     fake = FakeDaemon(telemetry=False, task_duration=600)
-    fake.mode, fake.task_t0 = P.MODE_RUNNING, time.monotonic()
+    fake.mode, fake.task_t0 = S.MODE_RUNNING, time.monotonic()
     mon = PtyMonitor(fake.endpoint, fake.telemetry_endpoint)
     try:
         mon.wait_for("TELEMETRY DOWN")
         mon.wait_for("MODE RUNNING")  # from the `status` command instead
         mon.key(" ")
         mon.wait_for("E-STOP SENT AND ACKNOWLEDGED")
-        assert fake.mode == P.MODE_ESTOP and fake.cmds().count("estop") == 1
+        assert fake.mode == S.MODE_ESTOP and fake.cmds().count("estop") == 1
         mon.key("\x03")  # Ctrl-C quits cleanly too
     finally:
         rc = mon.close()
@@ -212,7 +212,7 @@ def test_estop_key_works_with_the_telemetry_stream_down():
 
 
 def test_render_fits_80x24_and_shows_errors_in_deg_and_mm():
-    sample = {"t": 1.0, "seq": 1000, "mode": P.MODE_FAULT, "q": [0.1, 0.2],
+    sample = {"t": 1.0, "seq": 1000, "mode": S.MODE_FAULT, "q": [0.1, 0.2],
               "q_ref": [0.1 + math.radians(0.25), 0.2], "tau": [1.5, -0.25], "x": [0.3, 0.25],
               "x_ref": [0.302, 0.25], "force": [3.0, 0.0], "fault": 3}
     status = {"mode": "FAULT", "faults": ["TRACKING"]}
@@ -229,9 +229,9 @@ def test_render_fits_80x24_and_shows_errors_in_deg_and_mm():
 
 
 def test_render_says_what_is_happening_and_the_command_that_gets_out_of_it():
-    """The daemon's notices (rt_core.guidance, as `status` carries them): an IDLE arm outside its soft
+    """The daemon's notices (rtd.guidance, as `status` carries them): an IDLE arm outside its soft
     limits, and a recovery in progress."""
-    from rt_core.guidance import notices
+    from rtd.guidance import notices
 
     outside = {"mode": "IDLE", "brake": {"state": "engaged"}, "estimator_ready": True,
                "arm": {"q": [1.75, 1.0], "x": [0.1, 0.2], "inside_workspace": True,
@@ -278,7 +278,7 @@ def test_render_shows_task_progress_a_mode_colour_and_the_exact_reset_command():
 
 
 def test_estop_in_a_colour_terminal_is_red_and_names_the_endpoint(fake):
-    fake.mode = P.MODE_ENABLED
+    fake.mode = S.MODE_ENABLED
     mon = PtyMonitor(fake.endpoint, fake.telemetry_endpoint, term="xterm-256color")
     try:
         mon.wait_for("MODE ENABLED")
@@ -290,7 +290,7 @@ def test_estop_in_a_colour_terminal_is_red_and_names_the_endpoint(fake):
         mon.key("q")
     finally:
         rc = mon.close()
-    assert rc == 0 and fake.mode == P.MODE_ESTOP
+    assert rc == 0 and fake.mode == S.MODE_ESTOP
     assert re.search(r"\x1b\[[0-9;]*41m", mon.raw[before:]), "no red background after the e-stop"
 
 

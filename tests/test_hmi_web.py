@@ -42,7 +42,7 @@ ARTIFACTS = ROOT / "out" / "test-artifacts"
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-needs_daemon = pytest.mark.skipif(importlib.util.find_spec("rt_core.daemon") is None,
+needs_daemon = pytest.mark.skipif(importlib.util.find_spec("rtd.daemon") is None,
                                   reason="the RT daemon is not part of this build")
 
 
@@ -198,7 +198,7 @@ def probe():
 threading.Thread(target=probe, daemon=True).start()
 rc = main(["hmi", "web", "--port", "{port}", "--endpoint", "{free_tcp_endpoint()}",
            "--telemetry-endpoint", "{free_tcp_endpoint()}"])
-bad = ("numba", "llvmlite", "rt_core.tasks", "rt_core.telemetry", "rt_core.daemon")
+bad = ("numba", "llvmlite", "rt_core.tasks", "rt_core.telemetry", "rtd.daemon")
 loaded = [m for m in bad if m in sys.modules]
 print(json.dumps({{"rc": rc, "loaded": loaded, "aiohttp": "aiohttp" in sys.modules}}))
 """

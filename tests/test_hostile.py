@@ -14,7 +14,7 @@ import time
 import msgpack
 import pytest
 import zmq
-from rtd import Daemon, assert_gap_free, children, plant_children, running
+from daemon_process import Daemon, assert_gap_free, children, plant_children, running
 
 from itbot.bench_hostile import rss_mb
 

@@ -1,4 +1,4 @@
-"""The patient's hand model (rt_core.interaction): signs, bounds, determinism, kernel vs reference,
+"""The patient's hand model (model.interaction): signs, bounds, determinism, kernel vs reference,
 and the property the model was rebuilt for: a voluntary intent never acts as a negative damper, so a
 hold stays quiet (the replaced velocity relay pumped energy into it)."""
 
@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rt_core.interaction import (
+from model.interaction import (
     I_TREMOR_PHASE,
     INTERACTION_PRESETS,
     InteractionConfig,
@@ -230,8 +230,8 @@ def hold_with_the_patient(**overrides):
     the simple-task hand model: log columns and the handle velocity (finite differences of the FK)."""
     from itbot.scenarios import task_start
     from itbot.sim import L_F, L_Q, L_QREF, L_T, L_TAU, L_XY, simulate
+    from model.params import DEFAULT_PARAMS
     from rt_core import control, tasks
-    from rt_core.params import DEFAULT_PARAMS
 
     q0 = task_start("simple", DEFAULT_PARAMS)
     ref = tasks.build_task("hold", {"duration": 4.0}, DEFAULT_PARAMS, q0).ref_array()
@@ -333,7 +333,7 @@ def test_the_patients_differ_as_a_therapist_would_see_it():
     from hmi.session import session_metrics
     from itbot import scenarios
     from itbot.sim import L_F, simulate
-    from rt_core.params import DEFAULT_PARAMS
+    from model.params import DEFAULT_PARAMS
 
     sc = scenarios.SCENARIOS["repetitive-task"]
     ref = scenarios.reference(sc, 8.0, DEFAULT_PARAMS).ref_array()

@@ -1,4 +1,4 @@
-"""The compiled-kernel cache location and its pruning (rt_core.jit): a new numba-<hash> directory
+"""The compiled-kernel cache location and its pruning (model.jit): a new numba-<hash> directory
 removes the least recently used siblings, and nothing else is ever touched. Kernels compile without
 Numba's runtime: one that allocates is a compile error, views and scalar work are not."""
 
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from numba.core.errors import NumbaError
 
-from rt_core import jit
-from rt_core.jit import KEEP_CACHES, cache_dir, njit, prune_caches, use_cache
+from model import jit
+from model.jit import KEEP_CACHES, cache_dir, njit, prune_caches, use_cache
 
 HASHES = [f"{k:016x}" for k in range(1, 7)]  # numba-0000000000000001 ... 06
 

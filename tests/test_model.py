@@ -1,4 +1,4 @@
-"""Physics properties every robot model must have (rt_core/model.py; docs/CONTROL.md section 2)."""
+"""Physics properties every robot model must have (model/arm.py; docs/CONTROL.md section 2)."""
 
 import math
 from dataclasses import replace
@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rt_core import model
-from rt_core.params import DEFAULT_PARAMS
+from model import arm as model
+from model.params import DEFAULT_PARAMS
 
 angle = st.floats(-math.pi, math.pi, allow_nan=False)
 speed = st.floats(-5.0, 5.0, allow_nan=False)

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from rt_core.params import DEFAULT_PARAMS, ParamError, describe_params, load_params, with_overrides
+from model.params import DEFAULT_PARAMS, ParamError, describe_params, load_params, with_overrides
 from rt_core.safety import SafetyConfig, SafetyConfigError, pack_limits
 
 

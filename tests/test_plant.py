@@ -7,9 +7,9 @@ import pytest
 from allocations import bytes_allocated_by
 
 from drivers import available_plants, open_plant
-from rt_core.actuation import pack_actuation, torque_to_current_k
-from rt_core.model import forward_kinematics, gravity, mass_matrix, reflected_inertia, rest_pose
-from rt_core.params import DEFAULT_PARAMS, with_overrides
+from model.actuation import pack_actuation, torque_to_current_k
+from model.arm import forward_kinematics, gravity, mass_matrix, reflected_inertia, rest_pose
+from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core.plant import (
     BRAKE_ENGAGED,
     BRAKE_RELEASED,

@@ -13,7 +13,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rt_core import protocol as P
+from wire import protocol as P
+from wire import state as S
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "PROTOCOL.md"
 
@@ -386,21 +387,21 @@ def test_decode_reply_rejects_malformed_replies(frame):
 # --- telemetry definitions ----------------------------------------------------------------------
 def test_state_layout_is_contiguous_and_covers_required_keys():
     required = {"t", "seq", "q", "q_ref", "q_hat", "dq_hat", "d_hat", "tau", "mode"}
-    keys = [f.key for f in P.STATE_FIELDS]
+    keys = [f.key for f in S.STATE_FIELDS]
     assert required <= set(keys) and len(keys) == len(set(keys))
     offset = 0
-    for f in P.STATE_FIELDS:
-        assert P.STATE_OFFSETS[f.key] == offset and f.width in (1, 2) and f.unit
+    for f in S.STATE_FIELDS:
+        assert S.STATE_OFFSETS[f.key] == offset and f.width in (1, 2) and f.unit
         offset += f.width
-    assert offset == P.STATE_WIDTH
-    assert P.STATE_INT_KEYS <= {f.key for f in P.STATE_FIELDS if f.width == 1}
+    assert offset == S.STATE_WIDTH
+    assert S.STATE_INT_KEYS <= {f.key for f in S.STATE_FIELDS if f.width == 1}
 
 
 def test_mode_codes_are_distinct_and_named():
-    assert sorted(P.MODE_NAMES) == list(range(len(P.MODE_NAMES)))
-    assert {"IDLE", "ENABLED", "RUNNING", "STOPPING", "FAULT", "ESTOP", "FREE_DRIVE"} == set(P.MODE_CODES)
-    assert all(set(c.modes) <= set(P.MODE_NAMES) for c in P.COMMANDS.values())
-    assert not P.COMMANDS["estop"].needs_lease and P.COMMANDS["estop"].modes == P.ANY_MODE
+    assert sorted(S.MODE_NAMES) == list(range(len(S.MODE_NAMES)))
+    assert {"IDLE", "ENABLED", "RUNNING", "STOPPING", "FAULT", "ESTOP", "FREE_DRIVE"} == set(S.MODE_CODES)
+    assert all(set(c.modes) <= set(S.MODE_NAMES) for c in P.COMMANDS.values())
+    assert not P.COMMANDS["estop"].needs_lease and P.COMMANDS["estop"].modes == S.ANY_MODE
 
 
 def test_decode_state_and_status():
@@ -431,7 +432,7 @@ def test_only_loopback_endpoints_count_as_local(endpoint, local):
 
 
 def test_protocol_imports_neither_numba_nor_numpy():
-    code = "import sys, rt_core.protocol; print(sorted({'numba', 'numpy', 'zmq'} & set(sys.modules)))"
+    code = "import sys, wire.protocol; print(sorted({'numba', 'numpy', 'zmq'} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1])
     assert out.stdout.strip() == "[]"
@@ -440,7 +441,7 @@ def test_protocol_imports_neither_numba_nor_numpy():
 def test_protocol_doc_covers_every_command_error_code_and_field():
     text = DOC.read_text()
     assert re.search(rf"version\W+{P.PROTOCOL_VERSION}\b", text, re.IGNORECASE)
-    for name in [*P.COMMANDS, *P.ERROR_CODES, *P.MODE_CODES, *(f.key for f in P.STATE_FIELDS)]:
+    for name in [*P.COMMANDS, *P.ERROR_CODES, *S.MODE_CODES, *(f.key for f in S.STATE_FIELDS)]:
         assert f"`{name}`" in text, name
 
 

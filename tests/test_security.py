@@ -13,13 +13,11 @@ import time
 import msgpack
 import pytest
 import zmq
-from rtd import PHYSICS, Collector, Daemon, free_port, req_socket
+from daemon_process import PHYSICS, Collector, Daemon, free_port, req_socket
 
 from hmi.client import Client, DaemonError, NoDaemonError
-from rt_core import protocol as P
-from rt_core.daemon_config import ConfigError, DaemonConfig, SecurityConfig, check_exposure, parse_config
-from rt_core.protocol import NOT_CONTROLLER, REVOKED, ProtocolError
-from rt_core.security import (
+from rtd.config import ConfigError, DaemonConfig, SecurityConfig, check_exposure, parse_config
+from rtd.security import (
     REFUSED_CONNECTION,
     REFUSED_GLOBAL,
     AllowList,
@@ -31,7 +29,9 @@ from rt_core.security import (
     load_server_keys,
     start_authenticator,
 )
-from rt_core.server import CommandServer
+from rtd.server import CommandServer
+from wire import protocol as P
+from wire.protocol import NOT_CONTROLLER, REVOKED, ProtocolError
 
 
 class Clock:
@@ -187,7 +187,7 @@ def test_allow_list_follows_its_directory(tmp_path):
 
 EXHAUSTED = """
 import os, resource, sys
-from rt_core.security import AllowList
+from rtd.security import AllowList
 folder = sys.argv[1]
 t = [0.0]
 allowed = AllowList(folder, recheck_s=0.5, clock=lambda: t[0])

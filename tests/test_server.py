@@ -12,17 +12,18 @@ import msgpack
 import pytest
 import zmq
 
-from rt_core import protocol as P
-from rt_core import server as server_module
-from rt_core.security import LeaseManager, RequestBudget
-from rt_core.server import HARD_LIMIT_FACTOR, CommandRejected, CommandServer
+from rtd import server as server_module
+from rtd.security import LeaseManager, RequestBudget
+from rtd.server import HARD_LIMIT_FACTOR, CommandRejected, CommandServer
+from wire import protocol as P
+from wire import state as S
 
 
 class FakeDaemon:
     """A handler with the expected mode rules, recording every request it executes."""
 
     def __init__(self):
-        self.mode = P.MODE_IDLE
+        self.mode = S.MODE_IDLE
         self.handled = []
         self.raise_next = None
         self.result_next = None
@@ -36,13 +37,13 @@ class FakeDaemon:
             result, self.result_next = self.result_next, None
             return result
         if self.mode not in P.COMMANDS[req.cmd].modes:
-            raise CommandRejected(P.INVALID_STATE, f"{req.cmd} not allowed in {P.MODE_NAMES[self.mode]}")
+            raise CommandRejected(P.INVALID_STATE, f"{req.cmd} not allowed in {S.MODE_NAMES[self.mode]}")
         if req.cmd == "start" and req.args["task"] != "circle":
             raise CommandRejected(P.BAD_ARGS, f"unknown task {req.args['task']}")
-        self.mode = {"enable": P.MODE_ENABLED, "disable": P.MODE_IDLE, "start": P.MODE_RUNNING,
-                     "stop": P.MODE_ENABLED, "estop": P.MODE_ESTOP, "reset": P.MODE_IDLE,
+        self.mode = {"enable": S.MODE_ENABLED, "disable": S.MODE_IDLE, "start": S.MODE_RUNNING,
+                     "stop": S.MODE_ENABLED, "estop": S.MODE_ESTOP, "reset": S.MODE_IDLE,
                      }.get(req.cmd, self.mode)
-        return {"mode": P.MODE_NAMES[self.mode], "peer": req.peer, "client": req.client}
+        return {"mode": S.MODE_NAMES[self.mode], "peer": req.peer, "client": req.client}
 
 
 @pytest.fixture
@@ -92,7 +93,7 @@ def test_good_requests_get_ok_replies_with_the_id_echoed(client, daemon):
     assert reply["ok"] and reply["id"] == 2**64 - 1 and reply["result"]["client"] == "hmi-1"
     assert client({"cmd": "start", "args": {"task": "circle", "params": {"r": 0.05}}}) == {
         "ok": True, "id": None, "result": {"mode": "RUNNING", "peer": "127.0.0.1", "client": None}}
-    assert daemon.mode == P.MODE_RUNNING
+    assert daemon.mode == S.MODE_RUNNING
 
 
 @pytest.mark.parametrize("frame, code", [
@@ -112,7 +113,7 @@ def test_bad_requests_get_error_replies_and_never_reach_the_handler(client, daem
     assert reply["ok"] is False and reply["error"]["code"] == code
     assert isinstance(reply["error"]["message"], str) and reply["error"]["message"]
     assert reply["id"] == (frame.get("id") if isinstance(frame, dict) and code != P.BAD_REQUEST else None)
-    assert daemon.handled == [] and daemon.mode == P.MODE_IDLE
+    assert daemon.handled == [] and daemon.mode == S.MODE_IDLE
     assert server.stats()["by_code"] == {code: 1}
     assert client({"cmd": "status", "id": 99})["ok"]  # the server keeps serving
 
@@ -123,7 +124,7 @@ def test_handler_refusals_keep_their_code_and_leave_state_alone(client, daemon):
                                                      "message": "start not allowed in IDLE"}}
     assert client({"cmd": "enable"})["ok"]
     reply = client({"cmd": "start", "id": 2, "args": {"task": "square"}})
-    assert reply["error"]["code"] == P.BAD_ARGS and daemon.mode == P.MODE_ENABLED
+    assert reply["error"]["code"] == P.BAD_ARGS and daemon.mode == S.MODE_ENABLED
 
 
 def test_handler_exception_is_an_internal_error_and_the_server_keeps_serving(client, daemon, server):
@@ -219,7 +220,7 @@ class BlockingDaemon(FakeDaemon):
 @pytest.fixture
 def blocking():
     daemon = BlockingDaemon()
-    daemon.mode = P.MODE_ENABLED
+    daemon.mode = S.MODE_ENABLED
     srv = CommandServer(daemon, "tcp://127.0.0.1:*", poll_ms=10)
     srv.start()
     ctx = zmq.Context()
@@ -264,7 +265,7 @@ def test_an_estop_is_answered_while_a_command_blocks_and_overtakes_its_own_clien
     send(other, "status", 6)
     assert reply_id(builder) == (b"", 3)
     assert [reply_id(other)[1] for _ in range(3)] == [4, 5, 6]  # another client is not held up at all
-    assert daemon.mode == P.MODE_ESTOP
+    assert daemon.mode == S.MODE_ESTOP
     daemon.release["start"].set()
     assert [reply_id(builder)[1] for _ in range(2)] == [1, 2]  # the rest in order
     assert srv.stats()["urgent"] == 2
@@ -283,7 +284,7 @@ def test_slow_reads_hold_up_neither_control_commands_nor_heartbeats_of_other_cli
         send(hmi, cmd, 100 + k)
     assert [reply_id(hmi)[1] for _ in range(4)] == [100, 101, 102, 103]
     assert [r.cmd for r in daemon.handled] == ["heartbeat", "disable", "lease", "enable"]  # no get_config yet
-    assert daemon.mode == P.MODE_ENABLED
+    assert daemon.mode == S.MODE_ENABLED
     daemon.release["get_config"].set()
     assert sorted(reply_id(sock)[1] for sock in readers) == list(range(20))
     for sock in (*readers, hmi):

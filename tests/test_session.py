@@ -15,7 +15,7 @@ from hmi import session as H
 from hmi.client import Client
 from itbot.cli import main
 from itbot.scenarios import run_scenario
-from rt_core.protocol import MODE_RUNNING
+from wire.state import MODE_RUNNING
 
 FS = 1000.0
 

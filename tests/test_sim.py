@@ -11,7 +11,7 @@ import pytest
 from itbot.commands.sim import SCENARIO_NAMES
 from itbot.scenarios import SCENARIOS, paper_disturbance, reference, run_scenario
 from itbot.sim import L_F, L_Q, L_QREF, L_TAU, L_XY, L_XYREF
-from rt_core.model import forward_kinematics
+from model.arm import forward_kinematics
 
 
 def itbot(*args, cwd=None):
@@ -115,7 +115,7 @@ def test_reproduce_writes_the_table_and_figures(tmp_path):
 
 def test_table3_does_not_depend_on_the_patient_model():
     """The paper's scenarios run without a hand at the handle, so changing the patient model
-    (rt_core.interaction) cannot move Table 3 (docs/REPRODUCTION.md)."""
+    (model.interaction) cannot move Table 3 (docs/REPRODUCTION.md)."""
     from itbot.commands.reproduce import ROWS
 
     assert {SCENARIOS[name].interaction for name in ROWS} == {"none"}
@@ -186,12 +186,12 @@ def test_sim_runs_the_daemon_loop_on_the_virtual_plant_to_the_bit(fidelity):
 
     from drivers.virtual import VirtualPlant
     from itbot.sim import HOLD_BEFORE_START, L_DQHAT, L_MODE, L_QHAT, L_SAT, L_TAUH
+    from model.params import DEFAULT_PARAMS, with_overrides
     from rt_core import cycle as C
     from rt_core.control import O_DQHAT
-    from rt_core.params import DEFAULT_PARAMS, with_overrides
-    from rt_core.protocol import MODE_ENABLED, MODE_RUNNING
     from rt_core.safety import L_ALIVE_N, L_HOLD_SPEED, L_SETTLE_N, SafetyConfig
     from rt_core.telemetry import T_DQHAT1, T_MODE, T_QHAT1, T_QREF1, T_QTRUE1, T_TAU1, T_TAUP1
+    from wire.state import MODE_ENABLED, MODE_RUNNING
 
     heavy = with_overrides(DEFAULT_PARAMS, {"robot": {"m1": DEFAULT_PARAMS.robot.m1 * 1.2,
                                                       "m2": DEFAULT_PARAMS.robot.m2 * 1.2}})

@@ -9,9 +9,9 @@ import pytest
 from closed_loop import Loop, run_to_fault
 
 from rt_core import cycle as C
-from rt_core.protocol import MODE_ENABLED, MODE_FAULT, MODE_RUNNING
 from rt_core.safety import F_SENSOR_STUCK, F_SPEED_MISMATCH, FAULT_NAMES, SafetyConfig, fault_message
 from rt_core.telemetry import T_DQREF1
+from wire.state import MODE_ENABLED, MODE_FAULT, MODE_RUNNING
 
 pytestmark = pytest.mark.slow
 

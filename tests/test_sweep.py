@@ -25,9 +25,9 @@ from itbot.sweep import (
     parse_spec,
     run_case,
 )
+from model.interaction import INTERACTION_PRESETS
+from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core import control
-from rt_core.interaction import INTERACTION_PRESETS
-from rt_core.params import DEFAULT_PARAMS, with_overrides
 
 
 def itbot(*args, cwd=None, timeout=300):
@@ -202,8 +202,8 @@ def test_faults_latch_in_the_simulated_session_as_in_the_daemon():
     a hall count stuck from 0.5 s stops S3 with SENSOR_STUCK within its travel of 0.02 rad (the
     daemon's default limits; the paper scenarios' own are wider, itbot.scenarios.paper_safety)."""
     from itbot.sim import L_DQREF, L_FAULT, L_MODE
-    from rt_core.protocol import MODE_FAULT
     from rt_core.safety import FAULT_CODES, SafetyConfig
+    from wire.state import MODE_FAULT
 
     r, _ = run_scenario("paper-s2", "full", 2.0, safety=SafetyConfig())
     t, name, joint = r.faults[0]

@@ -8,9 +8,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from model.arm import forward_kinematics, inverse_kinematics
+from model.params import DEFAULT_PARAMS as P
 from rt_core import trajectory as tr
-from rt_core.model import forward_kinematics, inverse_kinematics
-from rt_core.params import DEFAULT_PARAMS as P
 from rt_core.tasks import TASKS, TaskError, build_task, task_catalog
 from rt_core.trajectory import TrajectoryError
 
@@ -167,7 +167,7 @@ def test_catalog_is_plain_json_and_matches_the_registry():
 
 
 def test_replay_takes_waypoints_as_a_list_or_as_json_text_and_refuses_bad_ones():
-    from rt_core.taskspec import MAX_POINTS
+    from wire.taskspec import MAX_POINTS
 
     points = TAUGHT
     a = build("replay", {"points": points, "sample_time": 0.02})

@@ -11,8 +11,8 @@ from test_hmi_cli import fake, hmi  # noqa: F401 - the fake daemon fixture and t
 from test_hmi_client import CATALOG
 
 from hmi.teach import TeachError, condition, task_spec
-from rt_core.model import inverse_kinematics
-from rt_core.params import DEFAULT_PARAMS as P
+from model.arm import inverse_kinematics
+from model.params import DEFAULT_PARAMS as P
 from rt_core.tasks import build_task, task_catalog
 from rt_core.trajectory import TrajectoryError, spline_joint
 

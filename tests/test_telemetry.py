@@ -13,9 +13,11 @@ import pytest
 import zmq
 
 from hmi.telemetry import TelemetrySubscriber
-from rt_core import protocol as P
 from rt_core import telemetry as T
 from rt_core.effort import EF_F, EF_F_SD, EF_TAU, EF_TAU_SD
+from rtd import publisher as PUB
+from wire import protocol as P
+from wire import state as S
 
 
 def write(ring, ring_seq, seqs, row=None):
@@ -52,7 +54,7 @@ def ctx():
 
 
 def open_pair(ctx, ring, ring_seq, sub_kwargs=None, **pub_kwargs):
-    pub = T.TelemetryPublisher(ring, ring_seq, endpoint="tcp://127.0.0.1:*", context=ctx, **pub_kwargs)
+    pub = PUB.TelemetryPublisher(ring, ring_seq, endpoint="tcp://127.0.0.1:*", context=ctx, **pub_kwargs)
     pub.open()
     sub = TelemetrySubscriber(pub.endpoint, (P.TOPIC_STATE,), context=ctx, **(sub_kwargs or {}))
     wait_for(lambda: pub.subscribe_events >= 1, step=lambda: pub.poll_once())
@@ -61,7 +63,7 @@ def open_pair(ctx, ring, ring_seq, sub_kwargs=None, **pub_kwargs):
 
 # --- layout and ring ----------------------------------------------------------------------------
 def test_layout_constants_follow_the_protocol_fields():
-    assert T.T_SIZE == P.STATE_WIDTH
+    assert T.T_SIZE == S.STATE_WIDTH
     named = {"t": T.T_T, "seq": T.T_SEQ, "mode": T.T_MODE, "q": T.T_Q1, "q_true": T.T_QTRUE1,
              "q_ref": T.T_QREF1, "dq_ref": T.T_DQREF1, "ddq_ref": T.T_DDQREF1, "q_hat": T.T_QHAT1,
              "dq_hat": T.T_DQHAT1, "d_hat": T.T_DHAT1, "tau": T.T_TAU1, "i_ref": T.T_IREF1,
@@ -73,20 +75,20 @@ def test_layout_constants_follow_the_protocol_fields():
              # and the therapy law's mode, assistance, resistance and handle error as one block
              "therapy": T.T_THERAPY, "assistance": T.T_THERAPY + 1, "resistance": T.T_THERAPY + 2,
              "handle_error": T.T_THERAPY + 3}
-    assert named == P.STATE_OFFSETS and T.T_FP1 == T.T_TAUP1 + EF_F
+    assert named == S.STATE_OFFSETS and T.T_FP1 == T.T_TAUP1 + EF_F
     assert (T.T_Q2, T.T_FY, T.T_Y, T.T_YREF, T.T_TAU2) == (T.T_Q1 + 1, T.T_FX + 1, T.T_X + 1, T.T_XREF + 1,
                                                           T.T_TAU1 + 1)
 
 
 def test_rows_become_sample_maps_with_the_protocol_keys_and_types():
     row = np.arange(T.T_SIZE, dtype=float) + 0.5
-    row[T.T_SEQ], row[T.T_MODE], row[T.T_FAULT] = 7, P.MODE_RUNNING, math.nan
+    row[T.T_SEQ], row[T.T_MODE], row[T.T_FAULT] = 7, S.MODE_RUNNING, math.nan
     (sample,) = T.rows_to_samples(row[None, :])
-    assert list(sample) == [f.key for f in P.STATE_FIELDS]
-    assert sample["seq"] == 7 and sample["mode"] == P.MODE_RUNNING and sample["fault"] == -1
-    assert all(type(sample[k]) is int for k in P.STATE_INT_KEYS)
+    assert list(sample) == [f.key for f in S.STATE_FIELDS]
+    assert sample["seq"] == 7 and sample["mode"] == S.MODE_RUNNING and sample["fault"] == -1
+    assert all(type(sample[k]) is int for k in S.STATE_INT_KEYS)
     assert sample["q"] == [T.T_Q1 + 0.5, T.T_Q2 + 0.5] and sample["t"] == 0.5
-    for f in P.STATE_FIELDS:
+    for f in S.STATE_FIELDS:
         assert (len(sample[f.key]) == 2) if f.width == 2 else not isinstance(sample[f.key], list)
 
 
@@ -201,7 +203,7 @@ def test_readers_are_independent_and_a_late_reader_starts_at_the_oldest_row():
 # --- publisher + subscriber over ZeroMQ ---------------------------------------------------------
 def test_subscriber_that_keeps_up_receives_every_seq_once_in_order(ctx):
     ring, ring_seq = T.new_ring(256)
-    pub = T.TelemetryPublisher(ring, ring_seq, endpoint="tcp://127.0.0.1:*", context=ctx, interval=0.002)
+    pub = PUB.TelemetryPublisher(ring, ring_seq, endpoint="tcp://127.0.0.1:*", context=ctx, interval=0.002)
     pub.start()
     try:
         sub = TelemetrySubscriber(pub.endpoint, context=ctx)
@@ -300,7 +302,7 @@ def _assert_plain(value):
 def test_payloads_are_plain_msgpack_arrays_of_maps_and_status_maps(ctx):
     ring, ring_seq = T.new_ring(64)
     now = [0.0]
-    pub = T.TelemetryPublisher(ring, ring_seq, lambda: {"mode": "RUNNING", "mode_code": P.MODE_RUNNING,
+    pub = PUB.TelemetryPublisher(ring, ring_seq, lambda: {"mode": "RUNNING", "mode_code": S.MODE_RUNNING,
                                                         "faults": [], "loop": {"missed": np.int64(3)}},
                                endpoint="tcp://127.0.0.1:*", context=ctx, clock=lambda: now[0])
     pub.open()
@@ -346,7 +348,7 @@ def test_status_is_published_at_the_status_rate_and_survives_a_failing_snapshot(
             raise RuntimeError("daemon bug")
         return {"mode": "IDLE"}
 
-    pub = T.TelemetryPublisher(ring, ring_seq, snapshot, endpoint="tcp://127.0.0.1:*", context=ctx)
+    pub = PUB.TelemetryPublisher(ring, ring_seq, snapshot, endpoint="tcp://127.0.0.1:*", context=ctx)
     pub.open()
     try:
         for k in range(200):  # 2 s of 10 ms polls in virtual time
@@ -361,12 +363,12 @@ def test_status_is_published_at_the_status_rate_and_survives_a_failing_snapshot(
 
 def test_publisher_thread_starts_stops_and_releases_the_endpoint():
     ring, ring_seq = T.new_ring(64)
-    pub = T.TelemetryPublisher(ring, ring_seq, endpoint="tcp://127.0.0.1:*", interval=0.001)
+    pub = PUB.TelemetryPublisher(ring, ring_seq, endpoint="tcp://127.0.0.1:*", interval=0.001)
     pub.start()
     wait_for(lambda: pub.polls >= 5)
     endpoint = pub.endpoint
     pub.stop()  # own context: terminated, so the port is free when stop returns
-    again = T.TelemetryPublisher(ring, ring_seq, endpoint=endpoint)
+    again = PUB.TelemetryPublisher(ring, ring_seq, endpoint=endpoint)
     again.open()
     assert again.endpoint == endpoint
     again.stop()
@@ -375,4 +377,4 @@ def test_publisher_thread_starts_stops_and_releases_the_endpoint():
 def test_non_loopback_bind_is_refused_without_explicit_opt_in():
     ring, ring_seq = T.new_ring(8)
     with pytest.raises(ValueError, match="not loopback"):
-        T.TelemetryPublisher(ring, ring_seq, endpoint="tcp://*:5556")
+        PUB.TelemetryPublisher(ring, ring_seq, endpoint="tcp://*:5556")

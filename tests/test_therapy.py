@@ -12,14 +12,14 @@ import pytest
 from closed_loop import Loop
 
 from hmi.session import Session, session_metrics
+from model.interaction import interaction_preset, pack_interaction
 from rt_core import cycle as C
 from rt_core.control import ControllerConfig
-from rt_core.interaction import interaction_preset, pack_interaction
-from rt_core.protocol import MODE_ENABLED, MODE_FREE_DRIVE, MODE_RUNNING, STATE_OFFSETS
 from rt_core.safety import SafetyConfig
 from rt_core.tasks import build_task
 from rt_core.telemetry import T_Q1, T_QHAT1, T_TAU1
 from rt_core.therapy import TH_ASSIST, TH_PASSIVE, TH_RESISTIVE, TH_STEP, THERAPY_MODES, TherapyConfig
+from wire.state import MODE_ENABLED, MODE_FREE_DRIVE, MODE_RUNNING, STATE_OFFSETS
 
 CONFIG = TherapyConfig()
 BOUND = CONFIG.bound  # 5 mm
@@ -247,7 +247,7 @@ def _allocations(mode, switch_to):
 
 def test_the_therapy_law_does_not_allocate():
     """Assist, then resistive, allocates nothing, as passive tracking (the kernels compile without
-    Numba's runtime, rt_core.jit: not even the boxing of the array arguments allocates)."""
+    Numba's runtime, model.jit: not even the boxing of the array arguments allocates)."""
     assert _allocations("assist", "resistive") == _allocations("passive", "passive") == 0
 
 
@@ -308,7 +308,7 @@ def test_a_configuration_out_of_range_is_refused(fields, message):
 
 
 def test_mode_names_are_the_protocols():
-    from rt_core.protocol import COMMANDS
+    from wire.protocol import COMMANDS
 
     assert tuple(COMMANDS["therapy"].args["mode"].choices) == (*THERAPY_MODES, "free")
 
@@ -320,7 +320,7 @@ def test_the_daemon_switches_modes_and_refuses_bad_requests_without_changing_the
     import subprocess
     import sys
 
-    from rtd import Daemon
+    from daemon_process import Daemon
 
     d = Daemon(tmp_path)
     try:
@@ -382,8 +382,8 @@ def test_a_fault_or_an_estop_in_assist_keeps_the_safety_path_of_passive_tracking
     stops) moves the law back to passive at the transfer rate, never in a step, and the stop ends
     with the brakes and the torque off as in passive tracking; an e-stop in assist zeroes the torque
     in the cycle that takes it."""
-    from rt_core.protocol import MODE_ESTOP, MODE_FAULT
     from rt_core.safety import F_HEARTBEAT
+    from wire.state import MODE_ESTOP, MODE_FAULT
 
     loop = _loop()
     _start_with_patient(loop, "weak-patient", "assist")

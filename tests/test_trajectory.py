@@ -6,9 +6,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from model.arm import forward_kinematics, inverse_kinematics, jacobian
+from model.params import DEFAULT_PARAMS as P
 from rt_core import trajectory as tr
-from rt_core.model import forward_kinematics, inverse_kinematics, jacobian
-from rt_core.params import DEFAULT_PARAMS as P
 from rt_core.trajectory import Trajectory, TrajectoryError
 
 DT = P.timing.rt_dt

@@ -13,7 +13,7 @@ import pytest
 from itbot.sweep import DEFAULT_SPEC, execute
 from itbot.tune import BASELINE, Trial, choose, objectives, pareto
 from rt_core import control
-from rt_core.daemon_config import load_config
+from rtd.config import load_config
 
 
 def itbot(*args, cwd=None, timeout=300):

@@ -21,7 +21,7 @@ from viewer_rules import SchemaRejected, foxglove_datatypes, plotjuggler_series,
 from hmi import recording as R
 from hmi.schemas import GAPS_TOPIC, SCHEMAS, STATE_TOPIC, STATUS_TOPIC
 from hmi.telemetry import TelemetrySubscriber
-from rt_core.protocol import STATE_FIELDS, STATE_INT_KEYS
+from wire.state import STATE_FIELDS, STATE_INT_KEYS
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 HERE = Path(__file__).resolve().parent

@@ -1,4 +1,4 @@
-"""The shared service-thread life cycle (rt_core.worker): start once, stop joins, a hung thread is
+"""The shared service-thread life cycle (wire.worker): start once, stop joins, a hung thread is
 reported, and the module stays importable by the HMI (standard library only)."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import threading
 
 import pytest
 
-from rt_core.worker import WorkerThread
+from wire.worker import WorkerThread
 
 
 def test_runs_until_stopped_then_can_start_again():
@@ -74,7 +74,7 @@ def test_stop_before_start_only_sets_the_flag():
 
 
 def test_worker_imports_only_the_standard_library():
-    code = ("import sys, rt_core.worker; "
+    code = ("import sys, wire.worker; "
             "print(sorted({'numba', 'numpy', 'zmq', 'msgpack'} & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "[]"

@@ -19,9 +19,9 @@ import numpy as np
 from drivers import open_plant
 from drivers.can.config import MAX_BUS_LOAD, CanConfig, default_can_config, replace_budget
 from drivers.can.zb12 import Zb12Config
-from rt_core.model import gravity
+from model.arm import gravity
+from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core.pacer import freeze_gc, thaw_gc
-from rt_core.params import DEFAULT_PARAMS, with_overrides
 from rt_core.plant import new_sensors
 
 SETUPS = (  # (label, plant kind, simulated device, configuration changes)

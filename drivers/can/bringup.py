@@ -19,7 +19,7 @@ from canopen.objectdictionary import ObjectDictionary
 from drivers.can import cia402 as c4
 from drivers.can.config import CanConfig
 from drivers.can.profiles import IDENTITY_OBJECTS, Identity, profile_for
-from rt_core.params import ItbotParams
+from model.params import ItbotParams
 from rt_core.plant import PlantError
 
 NODE_IDS = range(1, 128)

@@ -18,7 +18,7 @@ from typing import Any
 from can.interfaces import VALID_INTERFACES
 
 from drivers.can import cia402
-from rt_core.params import DEFAULT_PARAMS, ItbotParams, read_toml
+from model.params import DEFAULT_PARAMS, ItbotParams, read_toml
 
 MAX_BUS_LOAD = 0.80
 """Largest worst-case (fully bit-stuffed) bus load accepted: the rest is left for SDO, EMCY, error

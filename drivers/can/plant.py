@@ -89,7 +89,7 @@ from drivers.can.profiles import (
     SdoWrite,
     resolve,
 )
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
+from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core.plant import (
     BRAKE_ENGAGED,
     BRAKE_RELEASED,

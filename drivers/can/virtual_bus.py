@@ -38,7 +38,7 @@ from drivers.can.dictionary import find, load_dictionary, value_problem
 from drivers.can.profiles import PDO_INVALID
 from fpga_sim.drive import M_DQ1, M_Q1
 from fpga_sim.process import Emulation
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
+from model.params import DEFAULT_PARAMS, ItbotParams
 
 ABORT_UNSUPPORTED_ACCESS = 0x06010000
 ABORT_READ_ONLY = 0x06010002

@@ -52,7 +52,7 @@ from drivers.can import cia402 as c4
 from drivers.can.dictionary import find
 from drivers.can.virtual_bus import ABORT_VALUE_RANGE, BusDevices, Cia301Device
 from fpga_sim.drive import M_COUNT1, M_DQ1, M_I1
-from rt_core.params import ItbotParams, JointDriveParams
+from model.params import ItbotParams, JointDriveParams
 
 EPOS4_DICTIONARY = Path(__file__).with_name("devices") / "epos4_module_50_5_fw0150.xdd"
 # (index, sub) -> attribute of _Axis holding its live value (read by SDO and TPDOs, written by SDO/RPDOs).

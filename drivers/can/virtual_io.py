@@ -38,7 +38,7 @@ from drivers.can.zb12 import (
     OD_ENCODER_POSITION,
 )
 from fpga_sim.drive import M_COUNT1, M_I1
-from rt_core.params import ItbotParams
+from model.params import ItbotParams
 
 REFERENCE_RANGE_V = 10.0  # the ZB12A8's analog reference input, +-10 V
 EMCY_OUTPUT_ERROR = 0x8130  # heartbeat lost -> outputs to their error values (CiA 301 monitoring code)

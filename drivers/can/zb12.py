@@ -6,7 +6,7 @@ releases it, a fault line reports its faults, and the hall counts go to the FPGA
 I/O module carries the analog references (0x6411), the enables (0x6200) and the fault lines
 (0x6000) and reads the amplifiers' current monitors (0x6401); one CiA 406 encoder interface per
 joint counts the hall edges (0x6004). The 1 kHz cycle therefore sends motor *current*: the joint
-torque of the RT loop becomes the motor current through rt_core.actuation (as the `virtual` and
+torque of the RT loop becomes the motor current through model.actuation (as the `virtual` and
 `fpga` plants convert it), then volts through the amplifier's gain (`[amplifier] reference_gain`).
 
 Wiring, fixed (joint k = 0, 1): analog output k + 1 -> amplifier k reference; digital output bit k
@@ -73,8 +73,8 @@ from drivers.can.profiles import (
     heartbeat_writes,
     pdo_writes,
 )
-from rt_core.actuation import pack_actuation, torque_to_current_k
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
+from model.actuation import pack_actuation, torque_to_current_k
+from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core.plant import (
     BRAKE_RELEASED,
     EFFORT_CURRENT,

@@ -36,13 +36,8 @@ from hmi.client import NO_REPLY, Client, DaemonError
 from hmi.tasks import TaskParamError, check_task, reach_of
 from hmi.telemetry import TelemetrySubscriber
 from hmi.units import JOINT_ANGLE, web_charts
-from rt_core.protocol import (
-    DEFAULT_COMMAND_ENDPOINT,
-    DEFAULT_TELEMETRY_ENDPOINT,
-    MODE_NAMES,
-    TOPIC_STATE,
-    ProtocolError,
-)
+from wire.protocol import DEFAULT_COMMAND_ENDPOINT, DEFAULT_TELEMETRY_ENDPOINT, TOPIC_STATE, ProtocolError
+from wire.state import MODE_NAMES
 
 STATIC_DIR = Path(__file__).with_name("static")
 DEFAULT_HOST = "127.0.0.1"

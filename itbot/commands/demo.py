@@ -18,7 +18,7 @@ if TYPE_CHECKING:  # imported lazily at run time: `itbot --help` must stay light
     from hmi.client import Client
     from hmi.launch import DaemonProcess
 
-INTERACTION = {"simple": "simple-task", "repetitive": "repetitive-task"}  # rt_core.interaction presets
+INTERACTION = {"simple": "simple-task", "repetitive": "repetitive-task"}  # model.interaction presets
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -171,7 +171,7 @@ def _start_posture(task: str, params: dict) -> str:
     """The joint angles (TOML array, rad) with the handle at the task's start point (x0, y0): the
     virtual plant starts there, where the patient model's arm rests (vertical mounting: an unpowered
     arm falls until `enable`, which the demo sends as soon as the daemon is ready)."""
-    from rt_core.model import inverse_kinematics
+    from model.arm import inverse_kinematics
     from rt_core.tasks import TASKS
 
     spec = TASKS[task].params

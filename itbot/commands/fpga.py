@@ -7,7 +7,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from rt_core.protocol import DEFAULT_FPGA_ENDPOINT  # standard library + msgpack: no numba
+    from wire.protocol import DEFAULT_FPGA_ENDPOINT  # standard library + msgpack: no numba
 
     p = sub.add_parser("fpga", help="run the FPGA-sim process the `fpga` plant talks to")
     p.add_argument("--endpoint", default=DEFAULT_FPGA_ENDPOINT,
@@ -16,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--q0", nargs=2, type=float, metavar=("Q1", "Q2"), default=None,
                    help="initial joint angles in rad (default: the rest pose, [robot] rest_x / rest_y)")
     p.add_argument("--interaction", default="none", metavar="PRESET",
-                   help="patient hand model at the handle (rt_core.interaction preset; default none)")
+                   help="patient hand model at the handle (model.interaction preset; default none)")
     p.add_argument("--quiet", action="store_true", help="do not print the serving line")
     p.add_argument("--parent-pid", type=int, metavar="PID",
                    help="exit when process PID stops being the parent (used by the fpga plant's spawn)")
@@ -26,7 +26,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from drivers import check_joint_angles
     from itbot.cli import CliError
-    from rt_core.params import ParamError, load_params
+    from model.params import ParamError, load_params
 
     try:
         q0 = None if args.q0 is None else check_joint_angles(args.q0)

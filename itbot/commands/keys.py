@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from itbot.cli import CliError
-    from rt_core.security import SecurityError, generate_keys
+    from rtd.security import SecurityError, generate_keys
 
     name = args.name
     if name is not None and (name == "server" or not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", name)):

@@ -26,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from itbot.cli import CliError
-    from rt_core.params import ParamError, describe_params, load_params
+    from model.params import ParamError, describe_params, load_params
 
     if args.identify:
         return _identify(args.identify, args.json)
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.markdown:
         print(markdown(rows), end="")
-        print("\nPatient model (`rt_core.interaction`, defaults of its `none` preset), patient-effort "
+        print("\nPatient model (`model.interaction`, defaults of its `none` preset), patient-effort "
               "estimate (`rt_core.effort`) and therapy modes (`rt_core.therapy`; `source` ends with the "
               "range a configuration may set), docs/THERAPY.md: dataclasses of their modules; the last two "
               "are the `[effort]` and `[therapy]` sections of `itbot rt --config` (docs/DAEMON.md):\n")
@@ -59,11 +59,11 @@ def run(args: argparse.Namespace) -> int:
 
 def settings_rows() -> list:
     """The non-machine settings with physical units: the patient model (its "none" preset's
-    defaults, rt_core.interaction), the patient-effort estimate (rt_core.effort) and the therapy
+    defaults, model.interaction), the patient-effort estimate (rt_core.effort) and the therapy
     modes (rt_core.therapy)."""
+    from model.interaction import InteractionConfig
+    from model.params import describe_fields
     from rt_core.effort import EffortConfig
-    from rt_core.interaction import InteractionConfig
-    from rt_core.params import describe_fields
     from rt_core.therapy import TherapyConfig
 
     return (describe_fields("interaction", InteractionConfig()) + describe_fields("effort", EffortConfig())

@@ -1,7 +1,7 @@
 """`itbot rt`: run the RT daemon (1 kHz control loop, command and telemetry endpoints) on a plant.
 
 The composition root for the daemon: it reads and validates the configuration, builds the named plant
-(`drivers.open_plant`, no I/O yet) and hands it to `rt_core.daemon.RtDaemon`. Every error in the
+(`drivers.open_plant`, no I/O yet) and hands it to `rtd.daemon.RtDaemon`. Every error in the
 command line or the configuration file is found before a socket is bound or a process started.
 Nothing here names a backend's option or fault: the backends declare them (`drivers` registry), and
 their own flags (--can-interface, ...) and `--list-backends` are built from those declarations.
@@ -129,9 +129,9 @@ def build(args: argparse.Namespace) -> tuple[Any, Any]:
     """Validate everything and construct (no I/O): returns (daemon, duration)."""
 
     from itbot.cli import CliError
-    from rt_core.daemon_config import ConfigError, check_exposure, load_config
     from rt_core.plant import PlantError
-    from rt_core.security import SecurityError, load_server_keys
+    from rtd.config import ConfigError, check_exposure, load_config
+    from rtd.security import SecurityError, load_server_keys
 
     if args.duration is not None and not (math.isfinite(args.duration) and 0 < args.duration <= 86400):
         raise CliError(f"--duration {args.duration}: must be a number of seconds in (0, 86400]")
@@ -165,7 +165,7 @@ def build(args: argparse.Namespace) -> tuple[Any, Any]:
         plant.check_controller(cfg.controller.measurement, cfg.controller.force_comp)
     except PlantError as exc:
         raise CliError(str(exc).replace("\n", " ")) from None
-    from rt_core.daemon import RtDaemon
+    from rtd.daemon import RtDaemon
 
     if warning:
         print(f"[itbot rt] warning: {warning}", file=sys.stderr)
@@ -196,7 +196,7 @@ def list_backends(args: argparse.Namespace) -> int:
     except PlantError as exc:
         raise CliError(str(exc)) from None
     from drivers import format_fault
-    from rt_core.daemon import DAEMON_FAULTS
+    from rtd.daemon import DAEMON_FAULTS
 
     own = "\n".join(format_fault(name, f) for name, f in DAEMON_FAULTS.items())
     print(f"{text}\n\nevery plant: the daemon's own faults\n{own}\n\n(ARG? optional, ARG needed; joint 1 or "
@@ -210,9 +210,9 @@ def run(args: argparse.Namespace) -> int:
     import zmq
 
     from itbot.cli import CliError, skip_teardown
-    from rt_core.connguard import DescriptorBudgetError
     from rt_core.plant import PlantError
-    from rt_core.server import BindError
+    from rtd.connguard import DescriptorBudgetError
+    from rtd.server import BindError
 
     if args.list_backends:
         return list_backends(args)

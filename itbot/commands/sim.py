@@ -73,9 +73,9 @@ def load_machines(config: str | None, plant_config: str | None) -> tuple[Any, An
     from --config (physical sections, an optional [controller] and [therapy]) and --plant-config
     (physical only)."""
     from itbot.cli import CliError
-    from rt_core.daemon_config import ConfigError, parse_config
-    from rt_core.params import ParamError, load_params, read_toml
+    from model.params import ParamError, load_params, read_toml
     from rt_core.therapy import TherapyConfig
+    from rtd.config import ConfigError, parse_config
 
     try:
         params, controller, therapy = load_params(None), None, TherapyConfig()
@@ -96,7 +96,7 @@ def load_machines(config: str | None, plant_config: str | None) -> tuple[Any, An
 def patient_model(name: str | None) -> Any:
     """The InteractionConfig of preset `name` (--patient), None for the scenario's own."""
     from itbot.cli import CliError
-    from rt_core.interaction import interaction_preset
+    from model.interaction import interaction_preset
 
     if name is None:
         return None

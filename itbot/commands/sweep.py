@@ -54,7 +54,7 @@ def build_spec(args: argparse.Namespace) -> Any:
         parse_spec,
         resolve_controllers,
     )
-    from rt_core.params import ParamError, load_params, read_toml
+    from model.params import ParamError, load_params, read_toml
 
     try:
         spec = DEFAULT_SPEC
@@ -94,7 +94,7 @@ def _overrides(params: Any) -> dict[str, dict[str, Any]]:
     """ItbotParams -> {section: {field: value}} of what differs from the defaults."""
     from dataclasses import asdict
 
-    from rt_core.params import ItbotParams
+    from model.params import ItbotParams
 
     base, mine = asdict(ItbotParams()), asdict(params)
     return {s: {k: v for k, v in mine[s].items() if repr(v) != repr(base[s][k])} for s in mine

@@ -23,8 +23,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from rt_core.jit import njit
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
+from model.jit import njit
+from model.params import DEFAULT_PARAMS, ItbotParams
 
 # Layout of the packed model vector P (indices are compile-time constants in the kernels).
 P_L1 = 0  # link 1 length (m)

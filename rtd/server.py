@@ -6,7 +6,7 @@ e-stop waited behind whatever came first (a `start` building a long task: 136-64
 
 - the receiving thread (`itbot-commands`) owns the socket and only reads, routes and sends. It reads
   every request as it arrives, looks at its `cmd` without decoding the rest
-  (`rt_core.protocol.peek_request`, microseconds) and answers an **e-stop at once**, ahead of
+  (`wire.protocol.peek_request`, microseconds) and answers an **e-stop at once**, ahead of
   anything queued, from any client; `heartbeat` and `lease` (a few microseconds each, and the
   deadman must never wait behind a slow command) are answered by this thread too;
 - `status` and `get_config` go to the read worker, every other command (the mailbox commands,
@@ -16,12 +16,12 @@ e-stop waited behind whatever came first (a `start` building a long task: 136-64
   them in order), except an e-stop's, which overtakes.
 
 The receiving thread never decodes arguments (a 64 KiB request of numbers takes 34 ms to validate):
-the workers do, with `rt_core.protocol.decode_request`, apply the access rules (per-client rate
-limit, control lease: `rt_core.security`) and run the `CommandHandler` (the daemon). Every request
+the workers do, with `wire.protocol.decode_request`, apply the access rules (per-client rate
+limit, control lease: `rtd.security`) and run the `CommandHandler` (the daemon). Every request
 gets a reply: protocol violations, refusals and handler bugs all become error replies, and nothing a
 client sends can stop a thread. What clients make the daemon do is bounded first: every request but
 the e-stop is weighed on arrival, before any decoding, against its client's (the CURVE key, else the
-connection) and the shared request budget (`rt_core.security.RequestBudget`); one beyond gets
+connection) and the shared request budget (`rtd.security.RequestBudget`); one beyond gets
 `BUSY`, held `busy_hold_s` before it is sent (a tarpit: a flooding client cannot ask again at once,
 and its refusals cost a few per second instead of one per round trip). What waits is bounded: at
 most `MAX_QUEUED_JOBS` requests and `MAX_QUEUED_BYTES` of request frames (then `BUSY`),
@@ -50,8 +50,18 @@ from typing import Any, Protocol
 
 import zmq
 
-from rt_core.connguard import ConnectionGuard
-from rt_core.protocol import (
+from rtd.connguard import ConnectionGuard
+from rtd.security import (
+    BUSY_HOLD_S,
+    KEEPALIVE_COMMANDS,
+    REFUSED_CONNECTION,
+    CurveKeys,
+    LeaseManager,
+    RateLimiter,
+    RequestBudget,
+    request_cost,
+)
+from wire.protocol import (
     BAD_REQUEST,
     BUSY,
     COMMANDS,
@@ -69,17 +79,7 @@ from rt_core.protocol import (
     is_local_endpoint,
     peek_request,
 )
-from rt_core.security import (
-    BUSY_HOLD_S,
-    KEEPALIVE_COMMANDS,
-    REFUSED_CONNECTION,
-    CurveKeys,
-    LeaseManager,
-    RateLimiter,
-    RequestBudget,
-    request_cost,
-)
-from rt_core.worker import WorkerThread
+from wire.worker import WorkerThread
 
 log = logging.getLogger(__name__)
 
@@ -143,7 +143,7 @@ class CommandRejected(ProtocolError):
 
 class CommandHandler(Protocol):
     """What the daemon implements: execute one validated request and return its plain result
-    (see `rt_core.protocol.to_plain`), or raise CommandRejected. Called from the server's threads:
+    (see `wire.protocol.to_plain`), or raise CommandRejected. Called from the server's threads:
     `estop`, `heartbeat` and `lease` from the receiving thread, `status` and `get_config` from the
     read worker, every other command from the control worker (one at a time in each)."""
 
@@ -182,8 +182,8 @@ class CommandServer:
     `limiter` (per client identity, never for estop) and `lease` (commands marked needs_lease) are
     checked before the handler runs; `budget` weighs every request on arrival (`busy_hold_s`: how
     long its refusals are held); `curve` makes the socket a CURVE server (the context needs a
-    running ZAP authenticator, `rt_core.security.start_authenticator`); `guard` watches the socket's
-    connections (`rt_core.connguard`: connection cap, bytes not yet read per connection)."""
+    running ZAP authenticator, `rtd.security.start_authenticator`); `guard` watches the socket's
+    connections (`rtd.connguard`: connection cap, bytes not yet read per connection)."""
 
     _instances = itertools.count()
 

@@ -18,7 +18,7 @@ import msgpack
 import numpy as np
 import zmq
 
-from rt_core.model import inverse_kinematics
+from model.arm import inverse_kinematics
 
 MODE = {"IDLE": 0, "ENABLED": 1, "RUNNING": 2, "STOPPING": 3, "FAULT": 4, "ESTOP": 5}
 START = inverse_kinematics((0.15, 0.25), 1)  # the simple task's start point
@@ -68,12 +68,12 @@ def children(pid):
 
 
 def plant_children(pid):
-    """The children of daemon `pid` other than its task builder (rt_core.taskbuild)."""
+    """The children of daemon `pid` other than its task builder (rtd.taskbuild)."""
     out = []
     for kid in children(pid):
         try:
             with open(f"/proc/{kid}/cmdline", "rb") as fh:
-                if b"rt_core.taskbuild" not in fh.read():
+                if b"rtd.taskbuild" not in fh.read():
                     out.append(kid)
         except OSError:
             pass

@@ -39,7 +39,7 @@ import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
-from rt_core.protocol import NOT_CONTROLLER, ProtocolError
+from wire.protocol import NOT_CONTROLLER, ProtocolError
 
 log = logging.getLogger(__name__)
 

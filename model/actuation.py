@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from rt_core.jit import njit
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
+from model.jit import njit
+from model.params import DEFAULT_PARAMS, ItbotParams
 
 A_TPA1 = 0  # joint-1 torque per motor ampere, kt * N * efficiency (N m / A)
 A_TPA2 = 1

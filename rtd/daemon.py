@@ -12,7 +12,7 @@ Threads:
 - with `parent_pid`, a watcher thread sends the process SIGTERM once that parent is gone, so a killed
   launcher cannot leave the daemon running (the usual orderly shutdown follows: torque off).
 
-Access (`rt_core.security`): the server applies the per-client rate limit and the control lease
+Access (`rtd.security`): the server applies the per-client rate limit and the control lease
 before `handle`; with CURVE keys a ZAP authenticator admits only allow-listed client keys.
 `inject_fault` (a test facility, refused unless `[daemon] allow_fault_injection`) accepts the faults
 the running plant declares (`Plant.injectable_faults`) plus the daemon's own `stall`, and is applied
@@ -40,7 +40,9 @@ from typing import Any
 import numpy as np
 import zmq
 
-from rt_core.connguard import ConnectionGuard, descriptor_budget
+from model.arm import fk_k, pack_model, rest_pose
+from model.jit import compile_notice
+from model.params import ItbotParams
 from rt_core.control import (
     K_KD,
     K_KP,
@@ -109,13 +111,8 @@ from rt_core.cycle import (
     RtBuffers,
     warm_up,
 )
-from rt_core.daemon_config import DaemonConfig, SecurityConfig
 from rt_core.effort import EffortConfig
-from rt_core.guidance import hmi, mode_fix, notices
-from rt_core.jit import compile_notice
-from rt_core.model import fk_k, pack_model, rest_pose
 from rt_core.pacer import LoopStats, Pacer, configure_realtime, freeze_gc, thaw_gc
-from rt_core.params import ItbotParams
 from rt_core.plant import (
     RECOVERY_DONE,
     RECOVERY_FAILED,
@@ -125,23 +122,6 @@ from rt_core.plant import (
     Plant,
     PlantError,
     Recovery,
-)
-from rt_core.protocol import (
-    BAD_ARGS,
-    BUSY,
-    DEFAULT_COMMAND_ENDPOINT,
-    INVALID_STATE,
-    MAX_REQUEST_BYTES,
-    MODE_ESTOP,
-    MODE_FAULT,
-    MODE_FREE_DRIVE,
-    MODE_IDLE,
-    MODE_NAMES,
-    MODE_STOPPING,
-    PROTOCOL_VERSION,
-    REJECTED,
-    TIMEOUT,
-    Request,
 )
 from rt_core.safety import (
     F_COUNT,
@@ -156,7 +136,14 @@ from rt_core.safety import (
     SafetyConfig,
     fault_message,
 )
-from rt_core.security import (
+from rt_core.tasks import task_catalog
+from rt_core.therapy import TW_SIZE, TherapyConfig, therapy_status
+from rt_core.trajectory import Phase
+from rtd.config import DaemonConfig, SecurityConfig
+from rtd.connguard import ConnectionGuard, descriptor_budget
+from rtd.guidance import hmi, mode_fix, notices
+from rtd.publisher import TelemetryPublisher
+from rtd.security import (
     DEFAULT_REQUEST_COST,
     REQUEST_COSTS,
     CurveKeys,
@@ -165,12 +152,20 @@ from rt_core.security import (
     RequestBudget,
     start_authenticator,
 )
-from rt_core.server import CommandRejected, CommandServer
-from rt_core.taskbuild import BuildRefused, TaskBuilder, TaskBuildError
-from rt_core.tasks import task_catalog
-from rt_core.telemetry import TelemetryPublisher
-from rt_core.therapy import TW_SIZE, TherapyConfig, therapy_status
-from rt_core.trajectory import Phase
+from rtd.server import CommandRejected, CommandServer
+from rtd.taskbuild import BuildRefused, TaskBuilder, TaskBuildError
+from wire.protocol import (
+    BAD_ARGS,
+    BUSY,
+    DEFAULT_COMMAND_ENDPOINT,
+    INVALID_STATE,
+    MAX_REQUEST_BYTES,
+    PROTOCOL_VERSION,
+    REJECTED,
+    TIMEOUT,
+    Request,
+)
+from wire.state import MODE_ESTOP, MODE_FAULT, MODE_FREE_DRIVE, MODE_IDLE, MODE_NAMES, MODE_STOPPING
 
 PHASES = ("exchange", "cycle", "housekeeping")
 WARMUP_EXCHANGES = 5

@@ -47,8 +47,8 @@ from typing import Any
 
 import numpy as np
 
-from rt_core.jit import njit
-from rt_core.params import param_field
+from model.jit import njit
+from model.params import param_field
 
 # Layout of the packed interaction vector I.
 I_K = 0  # stiffness (N/m)

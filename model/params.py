@@ -1,7 +1,7 @@
 """Every physical parameter of the iTbot in one frozen structure, with unit and source.
 
 This is the "model" half of a MuJoCo-style model/data split: immutable numbers, validated once,
-then packed into flat float64 vectors (`rt_core.model.pack_model`, `fpga_sim.pack_drive`) that the
+then packed into flat float64 vectors (`model.arm.pack_model`, `fpga_sim.pack_drive`) that the
 compiled code reads. Nothing else in the project hard-codes a physical constant.
 
 Sources: "paper" = the FBC + DFK iTbot paper (Tables 1-2, sections 2 and 6); "maxon" / "AMC" =
@@ -226,7 +226,7 @@ AMPLIFIER_PEAK_CURRENT = 12.0  # A: AMC ZB12A8 data sheet, peak current (2 s)
 AMPLIFIER_CONTINUOUS_CURRENT = 6.0  # A: AMC ZB12A8 data sheet, continuous current
 AMPLIFIER_SUPPLY = (20.0, 80.0)  # V: AMC ZB12A8 data sheet, DC supply range
 MECHANICAL_TURN = 2.0 * math.pi  # rad: a cabled joint's stop lies within one turn each way (assumption)
-RT_DT_MAX = 10e-3  # s: see _check_timing (the shortest period is the daemon's: rt_core.daemon_config)
+RT_DT_MAX = 10e-3  # s: see _check_timing (the shortest period is the daemon's: rtd.config)
 GRAVITY_RANGE = (9.77, 9.84)  # m/s^2: Earth's surface, 9.780 (equator) to 9.832 (poles) in WGS 84 normal
 # gravity, about 0.003 less per km of altitude; the model is for a machine on Earth
 
@@ -345,7 +345,7 @@ def _check_timing(rt_dt: float) -> None:
     sampled loop's bounds (kd rt_dt <= 1, sqrt(kp) rt_dt <= 0.1: `ControllerConfig.check_period`,
     applied to every configured and every commanded gain) and the cycle-counted limits (20 cycles of
     silence, of missed deadlines) stay inside the 0.5 s deadman. The shortest is one FPGA substep for
-    the emulation (above), 0.25 ms for the daemon (`rt_core.daemon_config.MIN_DAEMON_PERIOD`)."""
+    the emulation (above), 0.25 ms for the daemon (`rtd.config.MIN_DAEMON_PERIOD`)."""
     if rt_dt > RT_DT_MAX:
         raise _refuse("timing", "rt_dt", rt_dt, f"above {RT_DT_MAX:g} s, the longest period the RT kernels "
                       "support (the sampled controller's stability bounds; docs/PARAMETERS.md)")

@@ -53,7 +53,7 @@ from typing import Any
 import zmq
 from zmq.utils.monitor import parse_monitor_message
 
-from rt_core.worker import WorkerThread
+from wire.worker import WorkerThread
 
 log = logging.getLogger(__name__)
 

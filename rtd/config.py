@@ -1,6 +1,6 @@
 """Configuration of the RT daemon: the `[daemon]` settings and the whole TOML file of `itbot rt --config`.
 
-The file holds the physical sections of `rt_core.params` (robot, joint1, joint2, amplifier, timing) and
+The file holds the physical sections of `model.params` (robot, joint1, joint2, amplifier, timing) and
 the daemon's own: `[daemon]` (`DaemonConfig`), `[security]` (`SecurityConfig`: CURVE keys, lease,
 rate limit), `[safety]` (`rt_core.safety.SafetyConfig`), `[controller]` (a preset plus overrides of
 `rt_core.control.ControllerConfig`), `[effort]` (`rt_core.effort.EffortConfig`: the patient-effort
@@ -19,14 +19,14 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from model.params import ItbotParams, ParamError, check_table, read_toml, with_overrides
 from rt_core.control import PRESETS, ControllerConfig, ControllerConfigError, preset
 from rt_core.effort import EffortConfig
 from rt_core.pacer import SWITCH_INTERVAL_S
-from rt_core.params import ItbotParams, ParamError, check_table, read_toml, with_overrides
-from rt_core.protocol import DEFAULT_COMMAND_ENDPOINT, DEFAULT_TELEMETRY_ENDPOINT, is_local_endpoint
 from rt_core.safety import SafetyConfig, SafetyConfigError, pack_limits
-from rt_core.security import BUSY_HOLD_S, MAX_REQUEST_COST
 from rt_core.therapy import JOINT_PER_HANDLE_MAX, TherapyConfig
+from rtd.security import BUSY_HOLD_S, MAX_REQUEST_COST
+from wire.protocol import DEFAULT_COMMAND_ENDPOINT, DEFAULT_TELEMETRY_ENDPOINT, is_local_endpoint
 
 PHYSICAL_SECTIONS = ("robot", "joint1", "joint2", "amplifier", "timing")
 MIN_DAEMON_PERIOD = 0.25e-3  # s: the pacer's spin (150 us) and a cycle's work (up to ~100 us) fit

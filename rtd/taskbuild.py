@@ -13,7 +13,7 @@ creates two anonymous memory files (memfd) of the largest table each (`MAX_DURAT
 which maps them too. A build writes into the buffer that does not hold the table the RT cycle runs
 from; the daemon stages a view of its first rows.
 
-The builder is `python -m rt_core.taskbuild SOCKET_FD TABLE_FD...`: requests and replies are
+The builder is `python -m rtd.taskbuild SOCKET_FD TABLE_FD...`: requests and replies are
 msgpack maps on a Unix seqpacket socket; it exits when the daemon's end closes (the daemon died).
 """
 
@@ -33,10 +33,10 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from rt_core.params import ItbotParams, with_overrides
+from model.params import ItbotParams, with_overrides
 from rt_core.tasks import build_task, plan_cartesian_move, plan_home, plan_jog, plan_joint_move
-from rt_core.taskspec import TaskError
 from rt_core.trajectory import MAX_DURATION, REF_SIZE, Phase, Trajectory, TrajectoryError
+from wire.taskspec import TaskError
 
 BUILD_TIMEOUT_S = 10.0  # longest wait for one build (a 900 s task takes 0.3-1.1 s on this machine)
 READY_TIMEOUT_S = 120.0  # longest start of the builder (imports; compiles on a machine without a cache)
@@ -110,7 +110,7 @@ class TaskBuilder:
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             fds = [theirs.fileno(), *self._fds]
-            self._proc = subprocess.Popen([sys.executable, "-m", "rt_core.taskbuild", *map(str, fds)],
+            self._proc = subprocess.Popen([sys.executable, "-m", "rtd.taskbuild", *map(str, fds)],
                                           pass_fds=fds, stdin=subprocess.DEVNULL)
         finally:
             theirs.close()

@@ -37,7 +37,7 @@ from typing import Any
 
 import numba
 
-_PACKAGES = ("rt_core", "fpga_sim", "drivers", "itbot")
+_PACKAGES = ("model", "wire", "rt_core", "rtd", "fpga_sim", "drivers", "itbot")
 KEEP_CACHES = 3  # cache directories kept, the current one included
 _CACHE_NAME = re.compile(r"numba-[0-9a-f]{16}")  # what cache_dir() names; nothing else is ever removed
 
