@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import socket
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -40,6 +41,7 @@ from rt_core.protocol import (
     BAD_MESSAGE,
     DEFAULT_COMMAND_ENDPOINT,
     DEFAULT_TELEMETRY_ENDPOINT,
+    ESTOP_DATAGRAM_BYTES,
     NOT_CONTROLLER,
     PROTOCOL_VERSION,
     TOPIC_STATE,
@@ -47,6 +49,8 @@ from rt_core.protocol import (
     ProtocolError,
     decode_reply,
     encode_request,
+    estop_endpoint_for,
+    udp_address,
 )
 from rt_core.worker import WorkerThread
 
@@ -56,6 +60,10 @@ PLANNING_TIMEOUT = 15.0
 """s: the least a motion command (`start`, `home`, `move`, `jog`) waits: the daemon plans and validates
 the whole trajectory before it answers (0.1 s for `simple`, seconds for a 15-minute task on a loaded
 machine), and a reply given up on would leave the robot moving with the client saying it failed."""
+ESTOP_RESEND_S = 0.02  # s: an e-stop datagram not answered by then is sent again (a datagram may be lost)
+ESTOP_DATAGRAM_WAIT_S = 0.5
+"""s: the longest `estop()` waits for the datagram's reply before it sends the e-stop on the command
+socket as well (the daemon's own wait for the latch is `ack_timeout_s`, 0.1 s by default)."""
 
 
 def curve_options(server_key: str | os.PathLike, client_key: str | os.PathLike) -> dict[int, bytes]:
@@ -105,7 +113,8 @@ class Client:
     def __init__(self, endpoint: str = DEFAULT_COMMAND_ENDPOINT, timeout: float = DEFAULT_TIMEOUT, *,
                  telemetry_endpoint: str = DEFAULT_TELEMETRY_ENDPOINT, name: str | None = None,
                  context: zmq.Context | None = None, server_key: str | os.PathLike | None = None,
-                 client_key: str | os.PathLike | None = None, sockopts: dict[int, Any] | None = None) -> None:
+                 client_key: str | os.PathLike | None = None, sockopts: dict[int, Any] | None = None,
+                 estop_endpoint: str | None = "auto") -> None:
         if not timeout > 0:
             raise ValueError(f"timeout must be > 0 s, got {timeout!r}")
         if (server_key is None) != (client_key is None):
@@ -116,6 +125,10 @@ class Client:
         self.lease: str | None = None  # the control lease token, sent with every request while held
         self.endpoint = endpoint
         self.telemetry_endpoint = telemetry_endpoint
+        # the e-stop datagram endpoint ("auto": beside a loopback command endpoint; None: none)
+        self.estop_endpoint = estop_endpoint_for(endpoint) if estop_endpoint == "auto" else estop_endpoint
+        if self.estop_endpoint is not None:
+            udp_address(self.estop_endpoint)  # ValueError now rather than at the e-stop
         self.timeout = timeout
         self.name = name or f"hmi-{os.getpid()}"
         self._context = context or zmq.Context.instance()
@@ -123,6 +136,7 @@ class Client:
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
         self._estop_client: Client | None = None  # its own socket and lock: see estop()
+        self._estop_socket: socket.socket | None = None
         self._estop_lock = threading.Lock()
 
     @classmethod
@@ -201,8 +215,12 @@ class Client:
                 self.lease = None  # the daemon is gone: its lease times out on its own
         with self._lock:
             self._discard_socket()
-        if self._estop_client is not None:
-            self._estop_client.close()
+        with self._estop_lock:
+            if self._estop_client is not None:
+                self._estop_client.close()
+            if self._estop_socket is not None:
+                self._estop_socket.close()
+                self._estop_socket = None
 
     def __enter__(self) -> Client:
         return self
@@ -269,14 +287,64 @@ class Client:
         return self.call("stop")
 
     def estop(self, reason: str | None = None) -> dict[str, Any]:
-        """Emergency stop; accepted in every mode. Sent on a socket of its own, so it never waits for
-        another request of this client still in flight (a `start` whose task is being built, in
-        another thread): the daemon answers e-stops ahead of everything else."""
+        """Emergency stop; accepted in every mode, from anyone. Sent first as a datagram to the
+        daemon's e-stop endpoint (`estop_endpoint`: a thread that does nothing else, unaffected by
+        other clients' connections and requests; docs/PROTOCOL.md "The e-stop datagram"), again every
+        ESTOP_RESEND_S until answered; when nothing listens there, or no reply came within
+        ESTOP_DATAGRAM_WAIT_S, on the command socket, on a socket of its own (so it never waits for
+        another request of this client still in flight), where the daemon answers it ahead of
+        everything else."""
+        args = None if reason is None else {"reason": reason}
+        t0 = time.monotonic()
         with self._estop_lock:
+            if self.estop_endpoint is not None:
+                result = self._estop_datagram(args, min(self.timeout, ESTOP_DATAGRAM_WAIT_S))
+                if result is not None:
+                    return result
             if self._estop_client is None:
-                self._estop_client = Client(self.endpoint, self.timeout, name=self.name,
+                self._estop_client = Client(self.endpoint, self.timeout, name=self.name, estop_endpoint=None,
                                             context=self._context, sockopts=self.sockopts)
-        return self._estop_client.call("estop", None if reason is None else {"reason": reason})
+        left = max(self.timeout - (time.monotonic() - t0), min(self.timeout, 0.1))
+        return self._estop_client.call("estop", args, timeout=left)
+
+    def _estop_datagram(self, args: Mapping[str, Any] | None, wait_s: float) -> dict[str, Any] | None:
+        """The e-stop's result from the datagram endpoint (DaemonError for an error reply), or None
+        when nothing listens there (the kernel's "port unreachable") or no reply came in `wait_s`.
+        Called with `_estop_lock`."""
+        req_id = next(self._ids)
+        frame = encode_request("estop", args, id=req_id, client=self.name)
+        if len(frame) > ESTOP_DATAGRAM_BYTES:
+            raise ValueError(f"e-stop request of {len(frame)} bytes exceeds {ESTOP_DATAGRAM_BYTES}: "
+                             "shorten the reason")
+        if self._estop_socket is None:
+            host, port = udp_address(self.estop_endpoint)
+            sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM)
+            sock.connect((host, port))  # connected: replies from elsewhere are dropped, ICMP errors seen
+            self._estop_socket = sock
+        sock = self._estop_socket
+        deadline = time.monotonic() + wait_s
+        try:
+            while (left := deadline - time.monotonic()) > 0:
+                sock.send(frame)
+                resend = time.monotonic() + min(left, ESTOP_RESEND_S)
+                while (wait := resend - time.monotonic()) > 0:
+                    sock.settimeout(wait)
+                    try:
+                        raw = sock.recv(65536)
+                    except TimeoutError:
+                        break
+                    try:
+                        reply = decode_reply(raw)
+                    except ProtocolError:
+                        continue  # not a reply to us: keep waiting for ours
+                    if reply.id != req_id:
+                        continue  # the answer to an earlier e-stop's resend
+                    if not reply.ok:
+                        raise DaemonError(reply.code or BAD_MESSAGE, reply.message or "")
+                    return reply.result
+        except ConnectionRefusedError:  # no e-stop endpoint there (ipc daemon, estop_endpoint off)
+            pass
+        return None
 
     def reset(self, pose: str | None = None) -> dict[str, Any]:
         """Clear a fault or e-stop. pose="rest" (simulated plants only) also puts the arm back at its

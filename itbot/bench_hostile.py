@@ -17,12 +17,14 @@ authorised subscriber losing nothing.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
 import resource
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -38,7 +40,7 @@ import zmq
 
 from hmi.client import curve_options
 from itbot.bench import _free_port
-from rt_core.protocol import MAX_REQUEST_BYTES
+from rt_core.protocol import MAX_REQUEST_BYTES, estop_endpoint_for, udp_address
 from rt_core.security import generate_keys
 from rt_core.server import HARD_LIMIT_FACTOR
 
@@ -48,7 +50,8 @@ mounting = "horizontal"
 missed_deadlines = 100000
 watchdog_gap = 2.0
 {security}"""
-PROBE_PERIOD_S = 0.01
+PROBE_PERIOD_S = 0.01  # s between two e-stops on one path (the prober alternates them)
+PATHS = ("command", "datagram")  # the e-stop on the command socket (as before), on its own endpoint
 NEWCOMERS = 5  # new clients spread over each attack (their e-stop, then a status)
 TARGETS = {"rss_growth_mb": 50.0, "telemetry_pause_ms": 50.0, "sigterm_s": 2.0, "estop_p99_ms": 5.0}
 
@@ -211,14 +214,20 @@ class TelemetryWatcher(Observer):
 
 
 class EstopProber(Observer):
-    """Samples are (round trip s, the reply's `latency_ms`: from the daemon's read of the request to
-    the latch) per e-stop, or None for no reply within 1 s. The difference is what the request spent
-    before the daemon read it (in the kernel and ZeroMQ's queues, behind other connections' frames)
-    and on the way back."""
+    """E-stops from another client every PROBE_PERIOD_S, alternating between the two paths
+    (`PATHS`): the command socket (a REQ client, as every e-stop went before) and the e-stop
+    datagram endpoint (a UDP socket, `rt_core.server.EstopDatagramServer`), side by side in one run.
+    Samples are (path, round trip s, the reply's `latency_ms`: from the request's arrival to the
+    latch, the reply's `flagged_ms`: the part of it until the flag was set) per e-stop, or
+    (path, None, None, None) for no reply within 1 s. "Arrival" is the kernel's receive time for a
+    datagram and the receiving thread's read for the command socket, so the command socket's
+    round trip minus its `latency_ms` is the wait before the read (the kernel, ZeroMQ's I/O thread
+    and fair queue behind the other connections' frames) plus the way back."""
 
     def __init__(self, ctx: zmq.Context, endpoint: str, sockopts: dict[int, Any]) -> None:
         super().__init__()
         self.ctx, self.endpoint, self.sockopts = ctx, endpoint, sockopts
+        self.datagram_address = udp_address(estop_endpoint_for(endpoint))
         self.active = threading.Event()  # probing (the build scenario gates it)
         self.active.set()
         self.halted = threading.Event()  # no more requests: the daemon is being stopped
@@ -232,32 +241,59 @@ class EstopProber(Observer):
         return sock
 
     def run(self) -> None:
-        sock = self._socket()
+        req = self._socket()
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        udp.connect(self.datagram_address)
         frame = msgpack.packb({"cmd": "estop", "client": "prober"})
-        while not self.stopping.wait(PROBE_PERIOD_S):
+        for k in itertools.count():
+            if self.stopping.wait(PROBE_PERIOD_S / 2):
+                break
             if self.halted.is_set() or not self.active.is_set():
                 continue
+            path = PATHS[k % 2]
             t0 = time.perf_counter()
-            sock.send(frame)
-            if sock.poll(1000):
-                reply = msgpack.unpackb(sock.recv(), raw=False)
-                round_trip = time.perf_counter() - t0
-                from_read = reply["result"].get("latency_ms", math.nan) if reply.get("ok") else math.nan
-                self.samples.append((round_trip, from_read))
+            if path == "command":
+                req.send(frame)
+                raw = req.recv() if req.poll(1000) else None
+                if raw is None:
+                    req.close(0)
+                    req = self._socket()
             else:
-                self.samples.append(None)
-                sock.close(0)
-                sock = self._socket()
-        sock.close(0)
+                udp.send(frame)
+                raw = _datagram_reply(udp, 1.0)
+            round_trip = time.perf_counter() - t0
+            if raw is None:
+                self.samples.append((path, None, None, None))
+                continue
+            reply = msgpack.unpackb(raw, raw=False)
+            result = (reply.get("result") or {}) if reply.get("ok") else {}
+            self.samples.append((path, round_trip, result.get("latency_ms", math.nan),
+                                 result.get("flagged_ms", math.nan)))
+        req.close(0)
+        udp.close()
 
     def summary(self, k: int) -> dict[str, Any]:
-        rows = self.phase(k)
-        got = np.array([r for r in rows if r is not None]).reshape(-1, 2)
+        return {path: self._path_summary(k, path) for path in PATHS}
+
+    def _path_summary(self, k: int, path: str) -> dict[str, Any]:
+        rows = [r[1:] for r in self.phase(k) if r[0] == path]
+        got = np.array([r for r in rows if r[0] is not None], dtype=float).reshape(-1, 3)
         if got.size == 0:
             return {"n": len(rows), "unanswered": len(rows)}
-        round_trip, from_read = got[:, 0] * 1e3, got[:, 1]
-        return {"n": len(rows), "unanswered": sum(r is None for r in rows), **_percentiles(round_trip),
-                "from_read": _percentiles(from_read[np.isfinite(from_read)])}
+        round_trip, arrival, flagged = got[:, 0] * 1e3, got[:, 1], got[:, 2]
+        ok = np.isfinite(arrival) & np.isfinite(flagged)
+        return {"n": len(rows), "unanswered": sum(r[0] is None for r in rows), **_percentiles(round_trip),
+                "from_arrival": _percentiles(arrival[ok]), "to_flag": _percentiles(flagged[ok]),
+                "flag_to_latch": _percentiles(arrival[ok] - flagged[ok])}
+
+
+def _datagram_reply(udp: socket.socket, timeout_s: float) -> bytes | None:
+    """The next datagram on `udp` within `timeout_s`, None when none came (or nothing listens)."""
+    udp.settimeout(timeout_s)
+    try:
+        return udp.recv(65536)
+    except (TimeoutError, ConnectionRefusedError):
+        return None
 
 
 def _percentiles(ms: np.ndarray) -> dict[str, float]:
@@ -432,6 +468,7 @@ def _run(work: Path, name: str, argv: list[str], seconds: float, progress: Calla
     where.mkdir()
     sc = Scenario(where, curve, nofile, priority)
     newcomers = Newcomers(sc.ctx, sc.cmd, sc.sockopts, seconds / (NEWCOMERS + 1))
+    load_before = os.getloadavg()[0]
     try:
         sc.snapshot()
         time.sleep(1.0)  # the quiet baseline
@@ -456,7 +493,9 @@ def _run(work: Path, name: str, argv: list[str], seconds: float, progress: Calla
     status = end.pop("status") or {}
     extra = {**end, "connections": status.get("connections"), "allow_list": status.get("allow_list"),
              "commands": {k: status.get("commands", {}).get(k)
-                          for k in ("requests", "urgent", "dropped", "budget")}}
+                          for k in ("requests", "urgent", "dropped", "budget")},
+             "estop_datagrams": status.get("estop_datagrams"),
+             "load_average": [load_before, os.getloadavg()[0]]}
     return sc.report({**extra, "newcomers": newcomers.summary()})
 
 
@@ -500,35 +539,56 @@ def run_hostile(quick: bool, progress: Callable[[str], None], priority: int | No
 
 def format_hostile(report: dict[str, Any]) -> str:
     """The table of docs/RELIABILITY.md section 7 (units in the header)."""
-    lines = ["| scenario | RSS growth (MB) | telemetry pause quiet / attack (ms) | samples lost | loop late "
-             "max quiet / attack (ms) | e-stop p99 quiet / attack (ms) | unanswered | SIGTERM (s) | cuts | "
-             "attacker's replies (count by code) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| scenario | load avg (1 min) | RSS growth (MB) | telemetry pause quiet / attack (ms) | "
+             "samples lost | loop late max quiet / attack (ms) | e-stop round trip p99 quiet / attack, "
+             "command socket (ms) | the same, datagram (ms) | unanswered | SIGTERM (s) | cuts | attacker's "
+             "replies (count by code) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in report["scenarios"].items():
         tq, ta = r["telemetry"]["quiet"], r["telemetry"]["attack"]
         eq, ea = r["estop"]["quiet"], r["estop"]["attack"]
         cuts = (r.get("connections") or {}).get("cuts", {})
-        lines.append(f"| {name} | {r['rss_growth_mb']:.1f} | {tq['pause_ms']:.1f} / {ta['pause_ms']:.1f} | "
-                     f"{ta['lost_samples']} | {tq.get('loop_late_max_ms', float('nan')):.1f} / "
-                     f"{ta.get('loop_late_max_ms', float('nan')):.1f} | "
-                     f"{eq.get('p99_ms', float('nan')):.2f} / "
-                     f"{ea.get('p99_ms', float('nan')):.2f} | {ea['unanswered']} | {r['sigterm_s']:.2f} | "
+        load = "-".join(f"{x:.1f}" for x in r.get("load_average", ()))
+        p99 = [f"{eq[p].get('p99_ms', math.nan):.2f} / {ea[p].get('p99_ms', math.nan):.2f}" for p in PATHS]
+        lines.append(f"| {name} | {load} | {r['rss_growth_mb']:.1f} | "
+                     f"{tq['pause_ms']:.1f} / {ta['pause_ms']:.1f} | "
+                     f"{ta['lost_samples']} | {tq.get('loop_late_max_ms', math.nan):.1f} / "
+                     f"{ta.get('loop_late_max_ms', math.nan):.1f} | {p99[0]} | {p99[1]} | "
+                     f"{' / '.join(str(ea[p]['unanswered']) for p in PATHS)} | {r['sigterm_s']:.2f} | "
                      f"{cuts or '-'} | {r.get('attacker_replies') or '-'} |")
-    return "\n".join(lines) + "\n\n" + format_where(report)
+    return "\n".join(lines) + "\n\n" + format_estop(report) + "\n\n" + format_where(report)
+
+
+def _triple(p: dict[str, float]) -> str:
+    return (f"{p.get('p50_ms', math.nan):.2f} / {p.get('p99_ms', math.nan):.2f} / "
+            f"{p.get('max_ms', math.nan):.1f}")
+
+
+def format_estop(report: dict[str, Any]) -> str:
+    """The e-stop during each attack, both paths side by side: round trip, from the request's
+    arrival to the latch (a datagram: the kernel's receive time; the command socket: the receiving
+    thread's read), and of that the part from the flag to the latch (the RT loop's next cycle)."""
+    lines = ["| scenario | path | e-stops | round trip p50 / p99 / max (ms) | from arrival to latch p50 / "
+             "p99 / max (ms) | arrival to flag p99 (ms) | flag to latch p99 (ms) |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in report["scenarios"].items():
+        for path in PATHS:
+            e = r["estop"]["attack"][path]
+            lines.append(f"| {name} | {path} | {e['n']} | {_triple(e)} | "
+                         f"{_triple(e.get('from_arrival', {}))} | "
+                         f"{e.get('to_flag', {}).get('p99_ms', math.nan):.2f} | "
+                         f"{e.get('flag_to_latch', {}).get('p99_ms', math.nan):.2f} |")
+    return "\n".join(lines)
 
 
 def format_where(report: dict[str, Any]) -> str:
-    """Where the e-stop's time goes during each attack: its round trip against the part from the
-    daemon's read, the connection churn, the daemon's busiest threads, and the new clients."""
-    lines = ["| scenario | e-stop round trip p50 / p99 / max (ms) | of it from the daemon's read p99 / max "
-             "(ms) | accepted / cut (connections/s) | daemon CPU, busiest threads (% of a core) | newcomers: "
-             "e-stops answered, max (ms); status served, max (ms) |", "|---|---|---|---|---|---|"]
+    """Where the daemon's time goes during each attack: the connection churn, its busiest threads,
+    and the new clients (a fresh REQ client's e-stop on the command socket, then its status)."""
+    lines = ["| scenario | accepted / cut (connections/s) | daemon CPU, busiest threads (% of a core) | "
+             "newcomers: e-stops answered, max (ms); status served, max (ms) |", "|---|---|---|---|"]
     for name, r in report["scenarios"].items():
-        e, phase, n = r["estop"]["attack"], r["phases"].get("attack", {}), r["newcomers"]
-        read = e.get("from_read", {})
+        phase, n = r["phases"].get("attack", {}), r["newcomers"]
         cpu = ", ".join(f"{k} {v:.0f}" for k, v in list(phase.get("cpu_pct", {}).items())[:4])
-        lines.append(f"| {name} | {e.get('p50_ms', math.nan):.2f} / {e.get('p99_ms', math.nan):.2f} / "
-                     f"{e.get('max_ms', math.nan):.1f} | {read.get('p99_ms', math.nan):.2f} / "
-                     f"{read.get('max_ms', math.nan):.1f} | {phase.get('accepted_per_s', math.nan):.0f} / "
+        lines.append(f"| {name} | {phase.get('accepted_per_s', math.nan):.0f} / "
                      f"{phase.get('cuts_per_s', math.nan):.0f} | {cpu} | {n['estop_answered']}/{n['n']}, "
                      f"{n['estop_max_ms']:.1f}; {n['status_served']}/{n['n']}, {n['status_max_ms']:.0f} |")
     return "\n".join(lines)

@@ -165,7 +165,7 @@ from rt_core.security import (
     RequestBudget,
     start_authenticator,
 )
-from rt_core.server import CommandRejected, CommandServer
+from rt_core.server import CommandRejected, CommandServer, EstopDatagramServer, estop_datagram_endpoint
 from rt_core.taskbuild import BuildRefused, TaskBuilder, TaskBuildError
 from rt_core.tasks import task_catalog
 from rt_core.telemetry import TelemetryPublisher
@@ -254,6 +254,7 @@ class RtDaemon:
         self.pacer = Pacer(dt, self.config.spin_s)
         self.rt_report: dict[str, Any] = {}
         self.server: CommandServer | None = None
+        self.estop_server: EstopDatagramServer | None = None  # the e-stop's own path (a UDP socket)
         self.publisher: TelemetryPublisher | None = None
         self.guard: ConnectionGuard | None = None
         self._context: zmq.Context | None = None
@@ -333,6 +334,10 @@ class RtDaemon:
             if self.curve is not None:  # before any bind: a CURVE socket without ZAP admits anyone
                 self._authenticator = start_authenticator(self._context, self.curve)
             self.server.start()
+            datagrams = estop_datagram_endpoint(c.estop_endpoint, self.server.endpoint)
+            if datagrams is not None:
+                self.estop_server = EstopDatagramServer(self, datagrams)
+                self.estop_server.start()
             self.publisher.start()
             self.guard.start()
         except BaseException:
@@ -404,7 +409,7 @@ class RtDaemon:
                 self.plant.exchange(np.zeros(2), scratch)
 
     def _close_sockets(self) -> None:
-        for part in (self.guard, self.server, self.publisher):
+        for part in (self.guard, self.estop_server, self.server, self.publisher):
             if part is not None:
                 try:
                     part.stop()
@@ -550,6 +555,7 @@ class RtDaemon:
                       else []},
             "task_builder": self.builder.stats(),
             "commands": self.server.stats() if self.server is not None else {},
+            "estop_datagrams": self.estop_server.stats() if self.estop_server is not None else None,
             "connections": self.guard.stats() if self.guard is not None else {},
             "telemetry": self.publisher.stats() if self.publisher is not None else {},
         })
@@ -605,7 +611,8 @@ class RtDaemon:
             "safety": asdict(self.safety), "daemon": asdict(self.config), "tasks": task_catalog(),
             "therapy": asdict(self.buffers.therapy),
             "endpoints": {"command": self.server.endpoint if self.server else None,
-                          "telemetry": self.publisher.endpoint if self.publisher else None},
+                          "telemetry": self.publisher.endpoint if self.publisher else None,
+                          "estop": self.estop_server.endpoint if self.estop_server else None},
             "limits": {"max_request_bytes": MAX_REQUEST_BYTES, "rate_limit": self.security.rate_limit,
                        "rate_burst": self.security.rate_burst,
                        "lease_timeout_s": self.security.lease_timeout,
@@ -846,15 +853,18 @@ class RtDaemon:
                             limits_lifted=task.limits_lifted, phases=phases, therapy=self._therapy_status())
 
     def _estop(self, request: Request) -> dict[str, Any]:
-        """Never queued behind other commands (the server answers it on arrival, ahead of anything
-        waiting): a flag the next cycle reads. `latency_ms` counts from when the server read the
-        request to when this thread saw the cycle's latch."""
+        """Never queued behind other commands (the command server answers it on arrival, ahead of
+        anything waiting; the e-stop datagram server has nothing else to do): a flag the next cycle
+        reads. `latency_ms` counts from the request's arrival (the datagram's kernel timestamp, or
+        when the command server read it) to when this thread saw the cycle's latch, `flagged_ms`
+        the part of it until the flag was set."""
         args = request.args
         D = self.buffers.D
         before = D[D_ESTOP_COUNT]
         self._estop_event.clear()
         received = int(D[D_SEQ])
         D[D_ESTOP_REQ] = 1.0  # adjacent to the read: the flag is set at cycle `received`
+        flagged = time.monotonic()
         if "reason" in args:
             self._estop_reason = args["reason"]
         taken = self._wait(lambda: True if D[D_ESTOP_COUNT] > before else None, self._estop_event)
@@ -863,9 +873,10 @@ class RtDaemon:
             raise CommandRejected(TIMEOUT, f"e-stop flag set at cycle {received}; the RT loop did not take "
                                   f"it within {ms:.0f} ms; it stays set")
         latched = int(D[D_ESTOP_SEQ])
-        arrival = time.monotonic() if request.received is None else request.received
+        arrival = flagged if request.received is None else request.received
         return {"mode": MODE_NAMES[self._mode()], "received_seq": received, "latched_seq": latched,
-                "latency_cycles": latched - received, "latency_ms": (time.monotonic() - arrival) * 1e3}
+                "latency_cycles": latched - received, "latency_ms": (time.monotonic() - arrival) * 1e3,
+                "flagged_ms": (flagged - arrival) * 1e3}
 
     def _reset(self, request: Request) -> dict[str, Any]:
         mode = self._mode()

@@ -23,11 +23,17 @@ from rt_core.control import PRESETS, ControllerConfig, ControllerConfigError, pr
 from rt_core.effort import EffortConfig
 from rt_core.pacer import SWITCH_INTERVAL_S
 from rt_core.params import ItbotParams, ParamError, check_table, read_toml, with_overrides
-from rt_core.protocol import DEFAULT_COMMAND_ENDPOINT, DEFAULT_TELEMETRY_ENDPOINT, is_local_endpoint
+from rt_core.protocol import (
+    DEFAULT_COMMAND_ENDPOINT,
+    DEFAULT_TELEMETRY_ENDPOINT,
+    is_local_endpoint,
+    udp_address,
+)
 from rt_core.safety import SafetyConfig, SafetyConfigError, pack_limits
 from rt_core.security import BUSY_HOLD_S, MAX_REQUEST_COST
 from rt_core.therapy import JOINT_PER_HANDLE_MAX, TherapyConfig
 
+ESTOP_AUTO, ESTOP_OFF = "auto", "off"  # [daemon] estop_endpoint: beside the command endpoint, or none
 PHYSICAL_SECTIONS = ("robot", "joint1", "joint2", "amplifier", "timing")
 MIN_DAEMON_PERIOD = 0.25e-3  # s: the pacer's spin (150 us) and a cycle's work (up to ~100 us) fit
 SECTIONS = (*PHYSICAL_SECTIONS, "daemon", "security", "safety", "controller", "effort", "therapy", "plant")
@@ -47,6 +53,8 @@ class DaemonConfig:
 
     command_endpoint: str = _d(DEFAULT_COMMAND_ENDPOINT, "endpoint", "REP socket for commands")
     telemetry_endpoint: str = _d(DEFAULT_TELEMETRY_ENDPOINT, "endpoint", "XPUB socket for telemetry")
+    estop_endpoint: str = _d(ESTOP_AUTO, "estop-endpoint", "UDP socket that takes only e-stops: auto (the "
+                             "command endpoint's port, loopback), off, or udp://HOST:PORT")
     priority: int | None = _d(None, "int?", "SCHED_FIFO priority of the RT thread (needs privileges)", 1, 99)
     cpu: int | None = _d(None, "int?", "pin the RT thread to this CPU", 0, 4095)
     lock_memory: bool = _d(True, "bool", "mlockall current and future pages (needs privileges)")
@@ -134,6 +142,14 @@ def _check(where: str, value: Any, m: dict[str, Any]) -> Any:
         transport, sep, rest = value.partition("://") if isinstance(value, str) else ("", "", "")
         if not (sep and rest and transport in ("tcp", "ipc")):
             raise ConfigError(f"{where} = {value!r}: must be tcp://HOST:PORT or ipc://PATH")
+        return value
+    if kind == "estop-endpoint":
+        if value in (ESTOP_AUTO, ESTOP_OFF):
+            return value
+        try:
+            udp_address(value if isinstance(value, str) else "")
+        except ValueError:
+            raise ConfigError(f"{where} = {value!r}: must be auto, off or udp://HOST:PORT") from None
         return value
     if kind == "path?":
         if value is not None and not (isinstance(value, str) and value):

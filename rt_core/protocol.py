@@ -648,6 +648,30 @@ class SeqTracker:
         return gap
 
 
+ESTOP_DATAGRAM_BYTES = 2048  # the largest e-stop datagram: cmd, id, client name and a reason fit
+
+
+def estop_endpoint_for(command_endpoint: str) -> str | None:
+    """The e-stop datagram endpoint beside the command endpoint tcp://HOST:PORT on a loopback host:
+    udp://HOST:PORT, the same port number (TCP and UDP ports are separate spaces), so a client finds
+    it from the command endpoint alone. None for any other endpoint: the e-stop then goes on the
+    command socket (docs/PROTOCOL.md, "The e-stop datagram")."""
+    transport, _, rest = command_endpoint.partition("://")
+    port = rest.rpartition(":")[2]
+    if transport != "tcp" or not port.isdigit() or not is_local_endpoint(command_endpoint):
+        return None
+    return f"udp://{rest}"
+
+
+def udp_address(endpoint: str) -> tuple[str, int]:
+    """(host, port) of udp://HOST:PORT (an IPv6 host in brackets); ValueError for anything else."""
+    transport, sep, rest = endpoint.partition("://")
+    host, colon, port = rest.rpartition(":")
+    if not (sep and transport == "udp" and colon and host and port.isdigit() and 0 <= int(port) < 65536):
+        raise ValueError(f"{endpoint!r}: an e-stop endpoint is udp://HOST:PORT")
+    return host.strip("[]"), int(port)
+
+
 def is_local_endpoint(endpoint: str) -> bool:
     """True for ipc://, inproc:// and tcp:// on a loopback address: the only endpoints that may be
     bound without CURVE authentication."""

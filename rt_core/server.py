@@ -42,6 +42,10 @@ import itertools
 import logging
 import math
 import queue
+import select
+import socket
+import struct
+import sys
 import threading
 import time
 from collections import Counter, OrderedDict, deque
@@ -56,6 +60,7 @@ from rt_core.protocol import (
     BUSY,
     COMMANDS,
     DEFAULT_COMMAND_ENDPOINT,
+    ESTOP_DATAGRAM_BYTES,
     INTERNAL,
     MAX_REQUEST_BYTES,
     RATE_LIMITED,
@@ -66,8 +71,10 @@ from rt_core.protocol import (
     decode_request,
     encode_reply_error,
     encode_reply_ok,
+    estop_endpoint_for,
     is_local_endpoint,
     peek_request,
+    udp_address,
 )
 from rt_core.security import (
     BUSY_HOLD_S,
@@ -562,3 +569,203 @@ def _frame_property(frame: zmq.Frame, name: str) -> str | None:
         return frame.get(name) or None
     except zmq.ZMQError:
         return None
+
+
+# ---------------------------------------------------------------- the e-stop datagram endpoint
+
+SO_TIMESTAMPNS = 35  # Linux (asm-generic/socket.h): the kernel's receive time of each datagram
+ESTOP_BATCH = 256  # datagrams read per wake-up: the e-stops among them share one latch
+ESTOP_ERROR_RATE = 50.0  # error replies per second at most; garbage beyond gets none (and costs a read)
+ESTOP_RECEIVE_BUFFER = 256 << 10  # bytes the kernel queues for the socket; beyond, datagrams are dropped
+
+
+def estop_datagram_endpoint(setting: str, command_endpoint: str) -> str | None:
+    """Where the e-stop datagram server binds for `[daemon] estop_endpoint` = `setting` beside the
+    bound `command_endpoint`: "off" none; "auto" udp:// on the command endpoint's host and port
+    number (`rt_core.protocol.estop_endpoint_for`, what clients derive), on 127.0.0.1 when the
+    command endpoint is not loopback (the datagram has no CURVE: only this machine's clients get it
+    unless it is configured explicitly), none for ipc://; else `setting` itself."""
+    if setting == "off":
+        return None
+    if setting != "auto":
+        return setting
+    beside = estop_endpoint_for(command_endpoint)
+    if beside is None and command_endpoint.startswith("tcp://"):
+        return f"udp://127.0.0.1:{command_endpoint.rpartition(':')[2]}"
+    return beside
+
+
+class EstopDatagramServer:
+    """The e-stop's own path: one UDP socket and one thread that do nothing else.
+
+    Why: on the command socket an e-stop is answered ahead of anything queued, but it still reaches
+    the receiving thread only after ZeroMQ's I/O thread and fair queue have passed it along with
+    every other connection's frames, and that thread shares its time with the flood it reads (500
+    connections: e-stop round trip p99 26 ms, docs/RELIABILITY.md section 7). Here no connection
+    exists that a client could hold open or churn, the socket costs one descriptor, and the thread
+    sleeps in the kernel until a datagram comes.
+
+    A datagram is the command socket's request frame, msgpack `{"cmd": "estop", ...}` of at most
+    ESTOP_DATAGRAM_BYTES; the reply (one datagram, to the sender) is the command socket's reply to
+    it. Its `cmd` is read before anything is decoded: anything but an e-stop gets one BAD_REQUEST
+    line and changes nothing (error replies are rate-limited: a garbage flood is read, not
+    answered). The e-stops of one wake-up share one latch. The kernel stamps each datagram's arrival
+    (SO_TIMESTAMPNS): `received`, and so the reply's `latency_ms`, count from it."""
+
+    def __init__(self, handler: CommandHandler, endpoint: str, *, poll_s: float = 0.05) -> None:
+        self.handler = handler
+        self._address = udp_address(endpoint)
+        self._poll_s = poll_s
+        self._socket: socket.socket | None = None
+        self._worker = WorkerThread(self._serve, "itbot-estop", "e-stop datagram server")
+        self._errors = RateLimiter(ESTOP_ERROR_RATE, round(ESTOP_ERROR_RATE))
+        self._count = threading.Lock()
+        self.endpoint: str | None = None
+        self.datagrams = 0
+        self.estops = 0
+        self.latches = 0
+        self.refused: Counter[str] = Counter()
+        self.unanswered = 0  # refusals beyond the error-reply rate
+        self.kernel_timestamps = False
+
+    def start(self) -> None:
+        """Bind in the caller's thread (a busy port raises BindError here), then serve in a new one."""
+        self._worker.start(self._bind)
+
+    def _bind(self) -> None:
+        host, port = self._address
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, ESTOP_RECEIVE_BUFFER)
+            if sys.platform.startswith("linux"):
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self.kernel_timestamps = True
+            sock.bind((host, port))
+        except OSError as exc:
+            sock.close()
+            err = zmq.ZMQError(exc.errno or 0, exc.strerror or str(exc))
+            raise BindError(f"udp://{host}:{port}", err) from None
+        sock.setblocking(False)
+        self._socket = sock
+        bound_host, bound_port = sock.getsockname()[:2]
+        self.endpoint = f"udp://{'[' + bound_host + ']' if ':' in bound_host else bound_host}:{bound_port}"
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._worker.stop(timeout)
+
+    @property
+    def running(self) -> bool:
+        return self._worker.running
+
+    def stats(self) -> dict[str, Any]:
+        """Datagrams read, e-stops among them, latches they shared, refusals by code, refusals left
+        unanswered (beyond the error-reply rate)."""
+        with self._count:
+            return {"endpoint": self.endpoint, "datagrams": self.datagrams, "estops": self.estops,
+                    "latches": self.latches, "refused": dict(self.refused), "unanswered": self.unanswered,
+                    "kernel_timestamps": self.kernel_timestamps}
+
+    def _serve(self) -> None:
+        sock = self._socket
+        assert sock is not None
+        ready = select.poll()
+        ready.register(sock, select.POLLIN)
+        try:
+            while not self._worker.stopping.is_set():
+                if not ready.poll(self._poll_s * 1e3):
+                    continue
+                batch = []
+                while len(batch) < ESTOP_BATCH:
+                    try:
+                        datagram = self._receive(sock)
+                    except BlockingIOError:
+                        break
+                    if datagram is not None:
+                        batch.append(datagram)
+                self._answer(sock, batch)
+        finally:
+            sock.close()
+            self._socket = None
+
+    def _receive(self, sock: socket.socket) -> tuple[bytes, Any, float, bool] | None:
+        """One datagram: (bytes, sender, arrival as time.monotonic, truncated); None for a read that
+        failed (an ICMP error of an earlier reply, say); BlockingIOError when none is waiting."""
+        try:
+            data, ancillary, msg_flags, sender = sock.recvmsg(ESTOP_DATAGRAM_BYTES + 1, 64)
+        except BlockingIOError:
+            raise
+        except OSError:
+            return None
+        read = time.monotonic()
+        arrival = read
+        for level, kind, value in ancillary:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
+                sec, nsec = struct.unpack("qq", value[:16])
+                arrival = read - max(0.0, time.time() - (sec + nsec * 1e-9))
+        truncated = bool(msg_flags & socket.MSG_TRUNC) or len(data) > ESTOP_DATAGRAM_BYTES
+        return data, sender, arrival, truncated
+
+    def _answer(self, sock: socket.socket, batch: list[tuple[bytes, Any, float, bool]]) -> None:
+        """Refuse what is not an e-stop, latch the e-stops once, answer each."""
+        estops = []
+        for data, sender, arrival, truncated in batch:
+            with self._count:
+                self.datagrams += 1
+            cmd, req_id = (None, None) if truncated else peek_request(data)
+            try:
+                if truncated:
+                    raise ProtocolError(TOO_LARGE, f"an e-stop datagram is at most {ESTOP_DATAGRAM_BYTES} "
+                                        "bytes")
+                if cmd != URGENT_COMMAND:
+                    raise ProtocolError(BAD_REQUEST, f"this endpoint takes only estop, got "
+                                        f"{str(cmd)[:32]!r}; send other commands to the command endpoint",
+                                        req_id)
+                request = replace(decode_request(data, ESTOP_DATAGRAM_BYTES), peer=_peer_text(sender),
+                                  received=arrival)
+            except ProtocolError as exc:
+                self._refuse(sock, sender, req_id if exc.id is None else exc.id, exc)
+                continue
+            estops.append((request, sender))
+        if not estops:
+            return
+        with self._count:
+            self.estops += len(estops)
+            self.latches += 1
+        first = next((r for r, _ in estops if "reason" in r.args), estops[0][0])
+        failure = None
+        try:
+            result = self.handler.handle(replace(first, received=min(r.received for r, _ in estops)))
+        except ProtocolError as exc:  # the RT loop did not take it (TIMEOUT)
+            failure = exc
+        except Exception as exc:
+            log.exception("internal error while latching an e-stop datagram")
+            failure = ProtocolError(INTERNAL, f"{type(exc).__name__}: {exc}")
+        if failure is not None:  # every sender hears why
+            for request, sender in estops:
+                self._send(sock, sender, encode_reply_error(request.id, failure.code, failure.message))
+            return
+        done = time.monotonic()
+        for request, sender in estops:
+            own = {**result, "latency_ms": (done - request.received) * 1e3} if len(estops) > 1 else result
+            self._send(sock, sender, encode_reply_ok(request.id, own))
+
+    def _refuse(self, sock: socket.socket, sender: Any, req_id: int | None, exc: ProtocolError) -> None:
+        with self._count:
+            self.refused[exc.code] += 1
+            allowed = self._errors.allow("errors")
+            if not allowed:
+                self.unanswered += 1
+        if allowed:
+            self._send(sock, sender, encode_reply_error(req_id, exc.code, exc.message))
+
+    @staticmethod
+    def _send(sock: socket.socket, sender: Any, reply: bytes) -> None:
+        try:
+            sock.sendto(reply, sender)
+        except OSError:  # the sender is gone or its buffer is full: a datagram may be lost
+            pass
+
+
+def _peer_text(sender: Any) -> str:
+    return f"{sender[0]}:{sender[1]}" if isinstance(sender, tuple) and len(sender) >= 2 else str(sender)

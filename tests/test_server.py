@@ -4,6 +4,7 @@ threads that answer what (an e-stop never waits), order per client, bounds."""
 from __future__ import annotations
 
 import math
+import socket
 import threading
 import time
 from collections import Counter
@@ -439,3 +440,161 @@ def test_the_lease_holders_heartbeats_pass_a_flood_of_heartbeats(daemon):
     for sock in (holder, *flood, outsider):
         sock.close(0)
     ctx.destroy(linger=0)
+
+
+# ------------------------------------------------------------------ the e-stop datagram endpoint
+
+
+class StuckDaemon(FakeDaemon):
+    """A FakeDaemon whose `heartbeat` blocks until released: answered by the command server's
+    receiving thread itself, so while it blocks, nothing on the command socket is read, e-stops
+    included. `estop` blocks too while `hold_estop` is set (a latch the RT loop is slow to take)."""
+
+    def __init__(self):
+        super().__init__()
+        self.release = threading.Event()
+        self.stuck = threading.Event()
+        self.hold_estop = threading.Event()
+        self.estop_released = threading.Event()
+
+    def handle(self, req):
+        if req.cmd == "heartbeat":
+            self.stuck.set()
+            assert self.release.wait(10)
+        if req.cmd == "estop" and self.hold_estop.is_set():
+            assert self.estop_released.wait(10)
+        return super().handle(req)
+
+
+@pytest.fixture
+def stuck():
+    daemon = StuckDaemon()
+    srv = CommandServer(daemon, "tcp://127.0.0.1:*", poll_ms=10)
+    srv.start()
+    datagrams = server_module.EstopDatagramServer(daemon, P.estop_endpoint_for(srv.endpoint))
+    datagrams.start()
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.settimeout(3.0)
+    udp.connect(P.udp_address(datagrams.endpoint))
+    ctx = zmq.Context()
+    yield daemon, srv, datagrams, udp, ctx
+    daemon.release.set()
+    daemon.estop_released.set()
+    udp.close()
+    datagrams.stop()
+    srv.stop()
+    ctx.destroy(linger=0)
+
+
+def datagram_call(udp, frame):
+    udp.send(frame if isinstance(frame, bytes) else msgpack.packb(frame, use_bin_type=True))
+    return msgpack.unpackb(udp.recv(65536), raw=False)
+
+
+def test_the_estop_datagram_endpoint_sits_on_the_command_ports_number():
+    assert P.estop_endpoint_for("tcp://127.0.0.1:5555") == "udp://127.0.0.1:5555"
+    assert P.estop_endpoint_for("tcp://[::1]:6000") == "udp://[::1]:6000"
+    for none in ("ipc:///tmp/x", "tcp://10.1.2.3:5555", "tcp://127.0.0.1:*"):
+        assert P.estop_endpoint_for(none) is None
+    beside = server_module.estop_datagram_endpoint
+    assert beside("auto", "tcp://127.0.0.1:5555") == "udp://127.0.0.1:5555"
+    assert beside("auto", "tcp://0.0.0.0:5555") == "udp://127.0.0.1:5555"  # no CURVE: this machine only
+    assert beside("auto", "ipc:///tmp/c") is None
+    assert beside("off", "tcp://127.0.0.1:5555") is None
+    assert beside("udp://127.0.0.1:7000", "tcp://127.0.0.1:5555") == "udp://127.0.0.1:7000"
+
+
+def test_an_estop_datagram_is_latched_while_the_command_socket_reads_nothing(stuck):
+    """The command server's receiving thread is stuck (a keepalive whose handler blocks): its socket's
+    e-stop goes unanswered, the datagram's is latched and answered, with its kernel arrival time."""
+    daemon, srv, datagrams, udp, ctx = stuck
+    blocker = dealer(ctx, srv.endpoint)
+    send(blocker, "heartbeat", 1)
+    assert daemon.stuck.wait(3)
+    queued = dealer(ctx, srv.endpoint)
+    send(queued, "estop", 2)
+    assert not queued.poll(200)  # nothing on the command socket is read now, its e-stop included
+    sent = time.monotonic()
+    reply = datagram_call(udp, {"cmd": "estop", "id": 9, "client": "panel", "args": {"reason": "stuck"}})
+    assert reply["ok"] and reply["id"] == 9 and reply["result"]["mode"] == "ESTOP"
+    (request,) = [r for r in daemon.handled if r.cmd == "estop"]
+    assert request.args == {"reason": "stuck"} and request.client == "panel"
+    assert request.peer.startswith("127.0.0.1:")
+    assert sent - 1.0 < request.received <= time.monotonic()  # the kernel's stamp, on time.monotonic
+    assert datagrams.stats()["estops"] == 1 and srv.stats()["urgent"] == 0
+    daemon.release.set()  # the command socket's own e-stop is answered once its thread is free
+    assert queued.poll(3000) and msgpack.unpackb(queued.recv_multipart()[1])["ok"]
+
+
+@pytest.mark.parametrize("frame, code", [
+    ({"cmd": "status", "id": 4}, P.BAD_REQUEST),
+    ({"cmd": "enable", "id": 4}, P.BAD_REQUEST),
+    ({"cmd": "reset", "id": 4, "args": {"pose": "rest"}}, P.BAD_REQUEST),
+    ({"cmd": "estop", "id": 4, "args": {"reason": 5}}, P.BAD_ARGS),
+    ({"cmd": "estop", "id": 4, "bogus": 1}, P.BAD_REQUEST),
+    (b"\xc1garbage", P.BAD_REQUEST),
+    (msgpack.packb([1, 2, 3]), P.BAD_REQUEST),
+    (msgpack.packb({"cmd": "estop", "args": {"reason": "x" * 200}, "pad": "y" * 3000}), P.TOO_LARGE),
+])
+def test_the_estop_datagram_endpoint_refuses_anything_else_in_one_line(stuck, frame, code):
+    daemon, srv, datagrams, udp, _ = stuck
+    daemon.mode = P.MODE_ENABLED
+    reply = datagram_call(udp, frame)
+    assert not reply["ok"] and reply["error"]["code"] == code
+    assert "\n" not in reply["error"]["message"]
+    if isinstance(frame, dict) and frame["cmd"] != "estop":
+        assert "only estop" in reply["error"]["message"] and reply["id"] == 4
+    assert daemon.handled == [] and daemon.mode == P.MODE_ENABLED  # nothing ran, nothing changed
+    assert datagrams.stats()["refused"] == {code: 1}
+
+
+def test_a_garbage_flood_on_the_estop_endpoint_is_read_not_answered_and_an_estop_still_latches(stuck):
+    daemon, _, datagrams, udp, _ = stuck
+    flood = 200
+    for k in range(flood):
+        udp.send(b"\xc1 %d" % k)
+    reply = datagram_call(udp, {"cmd": "status", "id": 1})  # the first error reply (the rest queue up)
+    assert reply["error"]["code"] == P.BAD_REQUEST
+    udp.send(msgpack.packb({"cmd": "estop", "id": 77}))
+    answered, latched = 1, None
+    while latched is None:
+        reply = msgpack.unpackb(udp.recv(65536), raw=False)
+        if reply["ok"]:
+            latched = reply
+        else:
+            answered += 1
+    assert latched["id"] == 77 and daemon.mode == P.MODE_ESTOP
+    stats = datagrams.stats()
+    assert stats["datagrams"] == flood + 2 and stats["refused"][P.BAD_REQUEST] == flood + 1
+    assert stats["unanswered"] == flood + 1 - answered > 0  # beyond the error-reply rate: read, not answered
+    assert answered <= server_module.ESTOP_ERROR_RATE * 2 + 10
+
+
+def test_estop_datagrams_waiting_together_share_one_latch(stuck):
+    daemon, _, datagrams, udp, _ = stuck
+    daemon.hold_estop.set()  # the first latch takes long; three more e-stops arrive meanwhile
+    udp.send(msgpack.packb({"cmd": "estop", "id": 1}))
+    deadline = time.monotonic() + 3
+    while not daemon.handled and time.monotonic() < deadline:
+        time.sleep(0.005)
+    others = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3)]
+    for k, s in enumerate(others, 2):
+        s.settimeout(3.0)
+        s.connect(P.udp_address(datagrams.endpoint))
+        s.send(msgpack.packb({"cmd": "estop", "id": k, "args": {"reason": f"panel {k}"}}))
+    daemon.estop_released.set()
+    assert msgpack.unpackb(udp.recv(65536))["id"] == 1
+    replies = [msgpack.unpackb(s.recv(65536), raw=False) for s in others]
+    for s in others:
+        s.close()
+    assert [r["id"] for r in replies] == [2, 3, 4] and all(r["ok"] for r in replies)
+    assert [r.cmd for r in daemon.handled] == ["estop", "estop"]  # the three waiting shared one latch
+    assert daemon.handled[1].args == {"reason": "panel 2"}
+    assert datagrams.stats()["latches"] == 2 and datagrams.stats()["estops"] == 4
+
+
+def test_a_busy_estop_port_raises_in_the_caller(stuck):
+    _, _, datagrams, _, _ = stuck
+    again = server_module.EstopDatagramServer(FakeDaemon(), datagrams.endpoint)
+    with pytest.raises(server_module.BindError, match="cannot bind udp://127.0.0.1:"):
+        again.start()
