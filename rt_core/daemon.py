@@ -336,7 +336,8 @@ class RtDaemon:
             self.server.start()
             datagrams = estop_datagram_endpoint(c.estop_endpoint, self.server.endpoint)
             if datagrams is not None:
-                self.estop_server = EstopDatagramServer(self, datagrams)
+                fifo = None if c.priority is None else max(1, c.priority - 1)  # just below the RT loop
+                self.estop_server = EstopDatagramServer(self, datagrams, priority=fifo)
                 self.estop_server.start()
             self.publisher.start()
             self.guard.start()

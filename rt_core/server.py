@@ -41,6 +41,7 @@ import heapq
 import itertools
 import logging
 import math
+import os
 import queue
 import select
 import socket
@@ -577,6 +578,7 @@ SO_TIMESTAMPNS = 35  # Linux (asm-generic/socket.h): the kernel's receive time o
 ESTOP_BATCH = 256  # datagrams read per wake-up: the e-stops among them share one latch
 ESTOP_ERROR_RATE = 50.0  # error replies per second at most; garbage beyond gets none (and costs a read)
 ESTOP_RECEIVE_BUFFER = 256 << 10  # bytes the kernel queues for the socket; beyond, datagrams are dropped
+ESTOP_FLOOD_REST_S = 1e-3  # s the thread rests after a full batch with no e-stop in it (a garbage flood)
 
 
 def estop_datagram_endpoint(setting: str, command_endpoint: str) -> str | None:
@@ -612,8 +614,11 @@ class EstopDatagramServer:
     answered). The e-stops of one wake-up share one latch. The kernel stamps each datagram's arrival
     (SO_TIMESTAMPNS): `received`, and so the reply's `latency_ms`, count from it."""
 
-    def __init__(self, handler: CommandHandler, endpoint: str, *, poll_s: float = 0.05) -> None:
+    def __init__(self, handler: CommandHandler, endpoint: str, *, poll_s: float = 0.05,
+                 priority: int | None = None) -> None:
         self.handler = handler
+        self.priority = priority  # SCHED_FIFO priority of its thread (the daemon's --priority - 1)
+        self.priority_applied: str | None = None
         self._address = udp_address(endpoint)
         self._poll_s = poll_s
         self._socket: socket.socket | None = None
@@ -664,13 +669,14 @@ class EstopDatagramServer:
         with self._count:
             return {"endpoint": self.endpoint, "datagrams": self.datagrams, "estops": self.estops,
                     "latches": self.latches, "refused": dict(self.refused), "unanswered": self.unanswered,
-                    "kernel_timestamps": self.kernel_timestamps}
+                    "kernel_timestamps": self.kernel_timestamps, "priority": self.priority_applied}
 
     def _serve(self) -> None:
         sock = self._socket
         assert sock is not None
         ready = select.poll()
         ready.register(sock, select.POLLIN)
+        self._go_realtime()
         try:
             while not self._worker.stopping.is_set():
                 if not ready.poll(self._poll_s * 1e3):
@@ -683,7 +689,8 @@ class EstopDatagramServer:
                         break
                     if datagram is not None:
                         batch.append(datagram)
-                self._answer(sock, batch)
+                if not self._answer(sock, batch) and len(batch) == ESTOP_BATCH:
+                    time.sleep(ESTOP_FLOOD_REST_S)  # a flood of refusals: leave the cores to the others
         finally:
             sock.close()
             self._socket = None
@@ -706,8 +713,19 @@ class EstopDatagramServer:
         truncated = bool(msg_flags & socket.MSG_TRUNC) or len(data) > ESTOP_DATAGRAM_BYTES
         return data, sender, arrival, truncated
 
-    def _answer(self, sock: socket.socket, batch: list[tuple[bytes, Any, float, bool]]) -> None:
-        """Refuse what is not an e-stop, latch the e-stops once, answer each."""
+    def _go_realtime(self) -> None:
+        """SCHED_FIFO for this thread when a priority is given: it sleeps in the kernel but for the
+        microseconds an e-stop takes, and must then not wait for the machine's other work."""
+        if self.priority is None:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+            self.priority_applied = f"SCHED_FIFO {self.priority}"
+        except (OSError, AttributeError) as exc:
+            self.priority_applied = f"refused: {exc}"
+
+    def _answer(self, sock: socket.socket, batch: list[tuple[bytes, Any, float, bool]]) -> bool:
+        """Refuse what is not an e-stop, latch the e-stops once, answer each; whether any came."""
         estops = []
         for data, sender, arrival, truncated in batch:
             with self._count:
@@ -728,7 +746,7 @@ class EstopDatagramServer:
                 continue
             estops.append((request, sender))
         if not estops:
-            return
+            return False
         with self._count:
             self.estops += len(estops)
             self.latches += 1
@@ -744,11 +762,12 @@ class EstopDatagramServer:
         if failure is not None:  # every sender hears why
             for request, sender in estops:
                 self._send(sock, sender, encode_reply_error(request.id, failure.code, failure.message))
-            return
+            return True
         done = time.monotonic()
         for request, sender in estops:
             own = {**result, "latency_ms": (done - request.received) * 1e3} if len(estops) > 1 else result
             self._send(sock, sender, encode_reply_ok(request.id, own))
+        return True
 
     def _refuse(self, sock: socket.socket, sender: Any, req_id: int | None, exc: ProtocolError) -> None:
         with self._count:

@@ -42,7 +42,7 @@ from rt_core.daemon import RtDaemon
 from rt_core.daemon_config import DaemonConfig, SecurityConfig
 from rt_core.params import DEFAULT_PARAMS, with_overrides
 from rt_core.plant import FAULT_DRIVE, RECOVERY_DONE, RECOVERY_FAILED, RECOVERY_RUNNING, SENS_FAULT, Recovery
-from rt_core.protocol import Request, decode_reply, encode_request
+from rt_core.protocol import Request, decode_reply, encode_request, estop_endpoint_for, udp_address
 from rt_core.safety import SafetyConfig
 
 pytestmark = pytest.mark.slow
@@ -172,6 +172,41 @@ def test_an_estop_is_not_delayed_by_another_clients_long_task_build(virtual):
     assert d.ok("reset")["mode"] == "IDLE"
 
 
+def test_the_estop_datagram_endpoint_latches_within_two_cycles_and_refuses_the_rest(virtual):
+    """The daemon's e-stop datagram endpoint, beside the command port (udp, same number): anything
+    but an e-stop is refused and changes nothing; an e-stop is latched within two cycles, its latency
+    counted from the kernel's arrival stamp."""
+    d = virtual
+    assert d.ok("get_config")["endpoints"]["estop"] == estop_endpoint_for(d.cmd)
+    if d.status()["mode"] != "IDLE":
+        d.ok("reset")
+    d.wait_ready()
+    d.ok("enable")
+    d.wait_mode("ENABLED")
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.settimeout(5.0)
+    udp.connect(udp_address(estop_endpoint_for(d.cmd)))
+    try:
+        for frame in (msgpack.packb({"cmd": "disable", "id": 1}), msgpack.packb({"cmd": "reset"}), b"\xc1"):
+            udp.send(frame)
+            assert msgpack.unpackb(udp.recv(65536))["error"]["code"] == "BAD_REQUEST"
+        before = d.status()
+        assert before["mode"] == "ENABLED" and before["estop_datagrams"]["refused"] == {"BAD_REQUEST": 3}
+        udp.send(msgpack.packb({"cmd": "estop", "id": 5, "args": {"reason": "panel"}}))
+        reply = msgpack.unpackb(udp.recv(65536), raw=False)
+    finally:
+        udp.close()
+    result = reply["result"]
+    assert reply["ok"] and reply["id"] == 5 and result["mode"] == "ESTOP"
+    assert 0 <= result["latched_seq"] - result["received_seq"] <= 2
+    assert 0 <= result["flagged_ms"] <= result["latency_ms"]
+    after = d.status()
+    assert after["mode"] == "ESTOP" and after["estop"]["count"] == before["estop"]["count"] + 1
+    assert after["estop"]["reason"] == "panel" and after["commands"]["urgent"] == before["commands"]["urgent"]
+    assert after["estop_datagrams"]["estops"] == 1 and after["estop_datagrams"]["kernel_timestamps"]
+    assert d.ok("reset")["mode"] == "IDLE"
+
+
 def test_virtual_telemetry_was_gap_free_and_sigterm_exits_zero(virtual):
     time.sleep(0.1)
     assert_gap_free(virtual.telemetry.array())
@@ -262,6 +297,7 @@ def _cli(*args, timeout=60):
     ("[robot\n", (), "is not valid TOML"),
     ('[daemon]\ntelemetry_endpoint = "tcp://0.0.0.0:5556"\n', (), "reachable from other hosts"),
     ('[daemon]\ncommand_endpoint = "udp://x"\n', (), "must be tcp://HOST:PORT or ipc://PATH"),
+    ('[daemon]\nestop_endpoint = "tcp://127.0.0.1:5"\n', (), "must be auto, off or udp://HOST:PORT"),
     ('[daemon]\nallow_fault_injection = "yes"\n', (), "must be true or false"),
     ("[security]\nrate_limit = 0\n", (), "[security] rate_limit = 0"),
     ('[security]\nserver_secret_key = "no.key"\nallowed_clients = "none"\n', (), "cannot read a zmq.auth"),

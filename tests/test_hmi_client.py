@@ -8,6 +8,7 @@ batches of 5) and "itbot/status" (10 Hz) in a thread; q follows q_ref, which mov
 from __future__ import annotations
 
 import math
+import socket
 import subprocess
 import sys
 import threading
@@ -20,7 +21,7 @@ import zmq
 from hmi.client import NO_REPLY, Client, DaemonError, Heartbeat, NoDaemonError
 from hmi.telemetry import TelemetrySubscriber
 from rt_core import protocol as P
-from rt_core.server import CommandRejected, CommandServer
+from rt_core.server import CommandRejected, CommandServer, EstopDatagramServer
 
 CATALOG = {"tasks": {
     "simple": {"description": "out and back", "limits_lifted": False, "params": {
@@ -41,7 +42,7 @@ class FakeDaemon:
     """Protocol test double: commands on `endpoint`, telemetry on `telemetry_endpoint`."""
 
     def __init__(self, rate_hz: float = 1000.0, drop: range | None = None, task_duration: float = 0.5,
-                 telemetry: bool = True) -> None:
+                 telemetry: bool = True, estop_datagrams: bool = True) -> None:
         self.mode = P.MODE_IDLE
         self.task: str | None = None
         self.requests: list[P.Request] = []
@@ -56,6 +57,10 @@ class FakeDaemon:
         self.server = CommandServer(self, "tcp://127.0.0.1:*", context=self.ctx, poll_ms=10)
         self.server.start()
         self.endpoint = self.server.endpoint
+        self.estop_server = None  # the e-stop datagram endpoint beside it, as the daemon's
+        if estop_datagrams:
+            self.estop_server = EstopDatagramServer(self, P.estop_endpoint_for(self.endpoint), poll_s=0.01)
+            self.estop_server.start()
         self.pub = self.ctx.socket(zmq.PUB)
         self.pub.setsockopt(zmq.LINGER, 0)
         self.pub.bind("tcp://127.0.0.1:*")
@@ -165,6 +170,8 @@ class FakeDaemon:
         self._stop.set()
         self._thread.join(2)
         self.pub.close(0)
+        if self.estop_server is not None:
+            self.estop_server.stop()
         self.server.stop()
         self.ctx.term()
 
@@ -324,3 +331,45 @@ def test_an_estop_does_not_wait_for_this_clients_request_in_flight(fake):
         assert time.monotonic() - t0 < 0.5 and worker.is_alive()  # answered while the start still runs
         worker.join(3)
     assert outcome == [P.INVALID_STATE]  # the start then found the robot e-stopped
+
+
+def test_an_estop_goes_to_the_datagram_endpoint_and_nothing_waits_on_the_command_socket(fake):
+    with Client(fake.endpoint, timeout=1.0, name="panel") as c:
+        assert c.estop_endpoint == P.estop_endpoint_for(fake.endpoint)
+        assert c.estop("datagram")["mode"] == "ESTOP"
+        assert c.estop()["mode"] == "ESTOP"  # the socket is kept; the next e-stop takes it again
+    assert fake.estop_server.stats()["estops"] == 2 and fake.server.stats()["urgent"] == 0
+    estops = [r for r in fake.requests if r.cmd == "estop"]
+    assert [r.args for r in estops] == [{"reason": "datagram"}, {}]
+    assert {r.client for r in estops} == {"panel"}
+
+
+def test_an_estop_falls_back_to_the_command_socket_where_no_datagram_endpoint_listens():
+    d = FakeDaemon(telemetry=False, estop_datagrams=False)  # ipc daemon, or estop_endpoint = "off"
+    try:
+        with Client(d.endpoint, timeout=1.0) as c:
+            assert c.estop("fallback")["mode"] == "ESTOP"  # the kernel said "port unreachable"
+        assert d.server.stats()["urgent"] == 1
+    finally:
+        d.close()
+
+
+def test_an_unanswered_estop_datagram_is_sent_again_then_the_command_socket_takes_it(monkeypatch):
+    """Something holds the UDP port and never answers (a daemon whose e-stop thread is gone): the
+    client resends every ESTOP_RESEND_S, then sends the e-stop on the command socket too."""
+    import hmi.client as client_module
+
+    monkeypatch.setattr(client_module, "ESTOP_DATAGRAM_WAIT_S", 0.15)
+    d = FakeDaemon(telemetry=False, estop_datagrams=False)
+    silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    silent.bind(P.udp_address(P.estop_endpoint_for(d.endpoint)))
+    try:
+        with Client(d.endpoint, timeout=1.0) as c:
+            assert c.estop("silent")["mode"] == "ESTOP"
+        silent.settimeout(0.5)
+        got = [msgpack.unpackb(silent.recv(4096), raw=False) for _ in range(2)]
+        assert got[0] == got[1] and got[0]["cmd"] == "estop"  # the same request, sent again
+        assert d.server.stats()["urgent"] == 1
+    finally:
+        silent.close()
+        d.close()
