@@ -3,16 +3,18 @@
 Each scenario starts a daemon (`python -m itbot rt`, virtual plant, horizontal mounting) and, beside
 it, three well-behaved observers in this process: a RSS sampler of the daemon (/proc/PID/status,
 every 5 ms), a telemetry subscriber (the longest pause between two `itbot/state` messages and the
-samples it lost, by `seq`) and an e-stop prober (a REQ client sending `estop` every 10 ms, its round
-trip timed: request sent to reply received, which contains the time from the request's arrival to
-the latch). First a quiet baseline, then the attack, run by `python -m itbot.hostile` in its own
-process, then SIGTERM while the attack still runs (time to exit). Side by side in one run: the
-prober's p99 and the telemetry pause without and with the attack.
+samples it lost, by `seq`) and an e-stop prober (an e-stop every 5 ms, alternately on the command
+socket, as every e-stop went before, and as a datagram to the e-stop endpoint: both paths side by
+side in one run, each timed from send to reply, with the daemon's own split from the request's
+arrival to the flag and to the latch). First a quiet baseline, then the attack, run by
+`python -m itbot.hostile` in its own process, then SIGTERM while the attack still runs (time to
+exit). Each scenario reports the load average (1 min) before and after it: other work on the
+machine sets the quiet baselines.
 
 Targets (docs/RELIABILITY.md section 7, issue 14): RSS growth < 50 MB, telemetry pause < 50 ms,
-SIGTERM < 2 s; e-stop round trip p99 <= 5 ms during a 900 s task's build, 500 requesting
-connections, and 1,100 idle connections with CURVE on under `ulimit -n 1024`, no key revoked, the
-authorised subscriber losing nothing.
+SIGTERM < 2 s; e-stop p99 <= 5 ms from the request's arrival during a 900 s task's build, 500
+requesting connections, and 1,100 idle connections with CURVE on under `ulimit -n 1024`, no key
+revoked, the authorised subscriber losing nothing.
 """
 
 from __future__ import annotations
@@ -472,7 +474,8 @@ def _run(work: Path, name: str, argv: list[str], seconds: float, progress: Calla
     try:
         sc.snapshot()
         time.sleep(1.0)  # the quiet baseline
-        endpoint = sc.tel if argv[0].startswith("subscribe") else sc.cmd
+        endpoint = {"subscribe": sc.tel, "datagram": estop_endpoint_for(sc.cmd)}.get(argv[0].split("-")[0],
+                                                                                     sc.cmd)
         sc.snapshot()
         attacker = sc.attack([argv[0], endpoint, *argv[1:]])
         sc.mark()  # from "ready": preparing the attack (a 256 MiB frame) is the attacker's own load
@@ -520,6 +523,8 @@ SCENARIOS = (  # name, attacker argv (endpoint inserted), seconds, curve, RLIMIT
     ("requests_500", ["requests", "500", "get_config"], 5.0, False, None),
     ("requests_100", ["requests", "100", "get_config"], 5.0, False, None),  # within max_connections: no churn
     ("idle_1100_curve_nofile_1024", ["connections", "1100"], 5.0, True, 1024),
+    ("estop_port_garbage", ["datagram-flood", "garbage"], 4.0, False, None),  # the e-stop path's own flood
+    ("estop_port_status", ["datagram-flood", "status"], 4.0, False, None),
 )
 
 

@@ -12,7 +12,10 @@ pyzmq or raw TCP sockets (nothing of our client library), until it is done or ki
   does not hold them), sending CMD (e.g. get_config) again once answered; on SIGTERM it prints the
   replies it got by code (`replies {"ok": N, "BUSY": M, ...}`, JSON);
 - `connections N`: N raw TCP connections that connect and then say nothing;
-- `start-long`: enable, then start an 881 s task, again whenever the robot is ENABLED.
+- `start-long`: enable, then start an 881 s task, again whenever the robot is ENABLED;
+- `datagram-flood KIND`: datagrams to the e-stop datagram endpoint (udp://HOST:PORT) as fast as
+  one socket sends them: `garbage` (bytes no request starts with) or `status` (a valid request of
+  another command); each is refused, and neither may delay another client's e-stop datagram.
 
 It prints "ready" once the attack is under way (connections open, first messages sent), so a driver
 can start measuring. The daemon's side is measured by the driver (`itbot.bench_hostile`).
@@ -31,7 +34,8 @@ from typing import Any
 import msgpack
 import zmq
 
-ATTACKS = ("subscribe-big", "subscribe-flood", "multipart", "requests", "connections", "start-long")
+ATTACKS = ("subscribe-big", "subscribe-flood", "multipart", "requests", "connections", "start-long",
+           "datagram-flood")
 LONG_TASK = {"task": "repetitive", "params": {"cycles": 100, "move_time": 2.2, "dwell": 2.2}}  # 881 s
 
 
@@ -118,6 +122,25 @@ def connections(endpoint: str, count: int) -> None:
     _hold()
 
 
+def datagram_flood(endpoint: str, kind: str) -> None:
+    host, port = endpoint.removeprefix("udp://").rsplit(":", 1)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setblocking(False)
+    payload = b"\xc1" * 64 if kind == "garbage" else msgpack.packb({"cmd": "status", "client": "flood"})
+    address = (host, int(port))
+    _ready()
+    while True:
+        try:
+            s.sendto(payload, address)
+        except (BlockingIOError, ConnectionRefusedError):
+            time.sleep(0)  # the send buffer is full (or an ICMP error came back): go on
+        try:
+            while True:
+                s.recv(65536)  # the refusals that were answered
+        except (BlockingIOError, ConnectionRefusedError):
+            pass
+
+
 def call(sock: zmq.Socket, cmd: str, args: dict[str, Any] | None = None, timeout_ms: int = 5000) -> Any:
     """One REQ round trip; None when no reply came."""
     sock.send(msgpack.packb({"cmd": cmd, "client": "hostile", **({"args": args} if args else {})}))
@@ -154,6 +177,9 @@ def main(argv: list[str]) -> int:
     attack, endpoint, *args = argv
     if attack == "connections":
         connections(endpoint, int(args[0]))
+        return 0
+    if attack == "datagram-flood":
+        datagram_flood(endpoint, args[0])
         return 0
     ctx = zmq.Context()
     if attack == "subscribe-big":

@@ -165,7 +165,13 @@ from rt_core.security import (
     RequestBudget,
     start_authenticator,
 )
-from rt_core.server import CommandRejected, CommandServer, EstopDatagramServer, estop_datagram_endpoint
+from rt_core.server import (
+    CommandRejected,
+    CommandServer,
+    EstopDatagramServer,
+    EstopFlag,
+    estop_datagram_endpoint,
+)
 from rt_core.taskbuild import BuildRefused, TaskBuilder, TaskBuildError
 from rt_core.tasks import task_catalog
 from rt_core.telemetry import TelemetryPublisher
@@ -337,7 +343,8 @@ class RtDaemon:
             datagrams = estop_datagram_endpoint(c.estop_endpoint, self.server.endpoint)
             if datagrams is not None:
                 fifo = None if c.priority is None else max(1, c.priority - 1)  # just below the RT loop
-                self.estop_server = EstopDatagramServer(self, datagrams, priority=fifo)
+                self.estop_server = EstopDatagramServer(self, datagrams, priority=fifo, flag=EstopFlag(
+                    self.buffers.D, D_ESTOP_REQ, D_ESTOP_COUNT, D_SEQ))
                 self.estop_server.start()
             self.publisher.start()
             self.guard.start()
@@ -861,11 +868,14 @@ class RtDaemon:
         the part of it until the flag was set."""
         args = request.args
         D = self.buffers.D
-        before = D[D_ESTOP_COUNT]
         self._estop_event.clear()
-        received = int(D[D_SEQ])
-        D[D_ESTOP_REQ] = 1.0  # adjacent to the read: the flag is set at cycle `received`
-        flagged = time.monotonic()
+        if request.preflagged is None:
+            before = D[D_ESTOP_COUNT]
+            received = int(D[D_SEQ])
+            D[D_ESTOP_REQ] = 1.0  # adjacent to the read: the flag is set at cycle `received`
+            flagged = time.monotonic()
+        else:  # the datagram thread set it already, from compiled code (rt_core.server.EstopFlag)
+            before, received, flagged = request.preflagged
         if "reason" in args:
             self._estop_reason = args["reason"]
         taken = self._wait(lambda: True if D[D_ESTOP_COUNT] > before else None, self._estop_event)

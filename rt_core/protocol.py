@@ -227,7 +227,9 @@ class Request:
     """A validated request. `args` holds only schema-checked values (numbers as float);
     `peer` (the TCP peer address) and `user` (the CURVE public key, z85, when authenticated) are
     filled in by the server from the transport, never from the message; so is `received`, when the
-    server read it (time.monotonic, s), from which the e-stop's latency is counted."""
+    server read it (time.monotonic, s), from which the e-stop's latency is counted; `preflagged`
+    (e-stop datagrams) when the transport set the cycle's e-stop flag itself: (e-stops taken before,
+    the cycle counter then, time.monotonic then)."""
 
     cmd: str
     args: dict[str, Any]
@@ -237,6 +239,7 @@ class Request:
     peer: str | None = None
     user: str | None = None
     received: float | None = None
+    preflagged: tuple[float, int, float] | None = None
 
 
 def _kind_name(value: Any) -> str:

@@ -36,6 +36,7 @@ The RT loop never touches this socket; the handler passes commands to it through
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import heapq
 import itertools
@@ -53,9 +54,11 @@ from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
+import numpy as np
 import zmq
 
 from rt_core.connguard import ConnectionGuard
+from rt_core.jit import njit
 from rt_core.protocol import (
     BAD_REQUEST,
     BUSY,
@@ -574,6 +577,56 @@ def _frame_property(frame: zmq.Frame, name: str) -> str | None:
 
 # ---------------------------------------------------------------- the e-stop datagram endpoint
 
+ESTOP_FIRST_ENTRY = np.frombuffer(b"\xa3cmd\xa5estop", np.uint8)  # after a fixmap header: cmd = "estop"
+_LIBC = ctypes.CDLL(None, use_errno=True)
+_POLL = _LIBC.poll
+_POLL.argtypes, _POLL.restype = [ctypes.c_void_p, ctypes.c_ulong, ctypes.c_int], ctypes.c_int
+_RECV = _LIBC.recv
+_RECV.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+_RECV.restype = ctypes.c_ssize_t
+_CLOCK_GETTIME = _LIBC.clock_gettime
+_CLOCK_GETTIME.argtypes, _CLOCK_GETTIME.restype = [ctypes.c_int, ctypes.c_void_p], ctypes.c_int
+_CLOCK_MONOTONIC = time.CLOCK_MONOTONIC if hasattr(time, "CLOCK_MONOTONIC") else 1
+
+
+@njit
+def estop_arrival_k(poll: Any, recv: Any, clock_gettime: Any, fd: int, pollfd: np.ndarray, peeked: np.ndarray,
+                    first_entry: np.ndarray, state: np.ndarray, where: np.ndarray, noted: np.ndarray,
+                    timeout_ms: int) -> int:
+    """Wait up to `timeout_ms` for a datagram on `fd` without Python's interpreter lock (libc's poll
+    and recv, called from compiled code); when the first one waiting begins with a msgpack map whose
+    first entry is `cmd = "estop"`, set the RT cycle's e-stop flag `state[where[0]]` at once, after
+    noting the e-stops taken so far `state[where[1]]`, the cycle counter `state[where[2]]` and the
+    time (CLOCK_MONOTONIC, s) in `noted`. The datagram stays queued (MSG_PEEK) for the Python side.
+    Returns 1 when it set the flag, 0 for another datagram, -1 when none came."""
+    pollfd[0] = fd | (1 << 32)  # struct pollfd {int fd; short events = POLLIN; short revents = 0}
+    if poll(pollfd.ctypes, 1, timeout_ms) <= 0:
+        return -1
+    n = recv(fd, peeked.ctypes, peeked.size, 2)  # MSG_PEEK
+    if n < first_entry.size + 1 or peeked[0] < 0x81 or peeked[0] > 0x8F:
+        return 0
+    for i in range(first_entry.size):
+        if peeked[1 + i] != first_entry[i]:
+            return 0
+    noted[0] = state[where[1]]
+    noted[1] = state[where[2]]
+    state[where[0]] = 1.0
+    clock_gettime(_CLOCK_MONOTONIC, pollfd.ctypes)  # struct timespec {sec; nsec} over pollfd[0:2]
+    noted[2] = pollfd[0] + pollfd[1] * 1e-9
+    return 1
+
+
+@dataclass(frozen=True)
+class EstopFlag:
+    """Where the RT cycle reads its e-stop request, for the datagram thread to set it itself: the
+    daemon's state vector and the indices of the flag, the count of e-stops taken and the cycle
+    counter (rt_core.cycle's D_ESTOP_REQ, D_ESTOP_COUNT, D_SEQ)."""
+
+    state: np.ndarray
+    request: int
+    taken: int
+    cycle: int
+
 SO_TIMESTAMPNS = 35  # Linux (asm-generic/socket.h): the kernel's receive time of each datagram
 ESTOP_BATCH = 256  # datagrams read per wake-up: the e-stops among them share one latch
 ESTOP_ERROR_RATE = 50.0  # error replies per second at most; garbage beyond gets none (and costs a read)
@@ -611,12 +664,23 @@ class EstopDatagramServer:
     ESTOP_DATAGRAM_BYTES; the reply (one datagram, to the sender) is the command socket's reply to
     it. Its `cmd` is read before anything is decoded: anything but an e-stop gets one BAD_REQUEST
     line and changes nothing (error replies are rate-limited: a garbage flood is read, not
-    answered). The e-stops of one wake-up share one latch. The kernel stamps each datagram's arrival
-    (SO_TIMESTAMPNS): `received`, and so the reply's `latency_ms`, count from it."""
+    answered); an e-stop whose rest is invalid (a bad reason) still stops, and its reply says what
+    was wrong. The e-stops of one wake-up share one latch. The kernel stamps each datagram's
+    arrival (SO_TIMESTAMPNS): `received`, and so the reply's `latency_ms`, count from it.
+
+    With `flag` (the daemon's), the thread waits in compiled code without Python's interpreter lock
+    (`estop_arrival_k`) and sets the cycle's e-stop flag itself the moment a datagram beginning with
+    `cmd = "estop"` arrives: the time the flag takes is then the thread's wake-up, not how long the
+    lock is held by other threads (under load, by threads the scheduler has preempted)."""
 
     def __init__(self, handler: CommandHandler, endpoint: str, *, poll_s: float = 0.05,
-                 priority: int | None = None) -> None:
+                 priority: int | None = None, flag: EstopFlag | None = None) -> None:
         self.handler = handler
+        self.flag = flag  # set by the thread itself, before Python sees the datagram (None: by the handler)
+        self._pollfd = np.zeros(2, np.int64)
+        self._peeked = np.zeros(ESTOP_DATAGRAM_BYTES + 1, np.uint8)
+        self._noted = np.zeros(3)
+        self._where = np.array([flag.request, flag.taken, flag.cycle] if flag else [0, 0, 0], np.int64)
         self.priority = priority  # SCHED_FIFO priority of its thread (the daemon's --priority - 1)
         self.priority_applied: str | None = None
         self._address = udp_address(endpoint)
@@ -653,6 +717,8 @@ class EstopDatagramServer:
             raise BindError(f"udp://{host}:{port}", err) from None
         sock.setblocking(False)
         self._socket = sock
+        if self.flag is not None:
+            self._wait_arrival(0)  # compiled (or loaded from the cache) here, not at the first e-stop
         bound_host, bound_port = sock.getsockname()[:2]
         self.endpoint = f"udp://{'[' + bound_host + ']' if ':' in bound_host else bound_host}:{bound_port}"
 
@@ -677,10 +743,19 @@ class EstopDatagramServer:
         ready = select.poll()
         ready.register(sock, select.POLLIN)
         self._go_realtime()
+        timeout_ms = round(self._poll_s * 1e3)
         try:
             while not self._worker.stopping.is_set():
-                if not ready.poll(self._poll_s * 1e3):
-                    continue
+                preflagged = None
+                if self.flag is None:
+                    if not ready.poll(timeout_ms):
+                        continue
+                else:
+                    arrived = self._wait_arrival(timeout_ms)
+                    if arrived < 0:
+                        continue
+                    if arrived == 1:
+                        preflagged = (float(self._noted[0]), int(self._noted[1]), float(self._noted[2]))
                 batch = []
                 while len(batch) < ESTOP_BATCH:
                     try:
@@ -689,11 +764,17 @@ class EstopDatagramServer:
                         break
                     if datagram is not None:
                         batch.append(datagram)
-                if not self._answer(sock, batch) and len(batch) == ESTOP_BATCH:
+                if not self._answer(sock, batch, preflagged) and len(batch) == ESTOP_BATCH:
                     time.sleep(ESTOP_FLOOD_REST_S)  # a flood of refusals: leave the cores to the others
         finally:
             sock.close()
             self._socket = None
+
+    def _wait_arrival(self, timeout_ms: int) -> int:
+        """`estop_arrival_k` on this socket: 1 the flag is set, 0 another datagram, -1 none came."""
+        return estop_arrival_k(_POLL, _RECV, _CLOCK_GETTIME, self._socket.fileno(), self._pollfd,
+                               self._peeked, ESTOP_FIRST_ENTRY, self.flag.state, self._where, self._noted,
+                               timeout_ms)
 
     def _receive(self, sock: socket.socket) -> tuple[bytes, Any, float, bool] | None:
         """One datagram: (bytes, sender, arrival as time.monotonic, truncated); None for a read that
@@ -724,49 +805,59 @@ class EstopDatagramServer:
         except (OSError, AttributeError) as exc:
             self.priority_applied = f"refused: {exc}"
 
-    def _answer(self, sock: socket.socket, batch: list[tuple[bytes, Any, float, bool]]) -> bool:
-        """Refuse what is not an e-stop, latch the e-stops once, answer each; whether any came."""
+    def _answer(self, sock: socket.socket, batch: list[tuple[bytes, Any, float, bool]],
+                preflagged: tuple[float, int, float] | None = None) -> bool:
+        """Refuse what is not an e-stop, latch the e-stops once (the first of the batch already
+        flagged when `preflagged`), answer each; whether any came. A datagram whose `cmd` is estop
+        stops the robot even when the rest of it is invalid: that is reported, the stop stands."""
         estops = []
         for data, sender, arrival, truncated in batch:
             with self._count:
                 self.datagrams += 1
-            cmd, req_id = (None, None) if truncated else peek_request(data)
+            cmd, req_id = peek_request(data)
+            if cmd != URGENT_COMMAND:
+                self._refuse(sock, sender, req_id, ProtocolError(
+                    BAD_REQUEST, f"this endpoint takes only estop, got {str(cmd)[:32]!r}; send other "
+                    "commands to the command endpoint"))
+                continue
+            peer, problem = _peer_text(sender), None
             try:
                 if truncated:
                     raise ProtocolError(TOO_LARGE, f"an e-stop datagram is at most {ESTOP_DATAGRAM_BYTES} "
                                         "bytes")
-                if cmd != URGENT_COMMAND:
-                    raise ProtocolError(BAD_REQUEST, f"this endpoint takes only estop, got "
-                                        f"{str(cmd)[:32]!r}; send other commands to the command endpoint",
-                                        req_id)
-                request = replace(decode_request(data, ESTOP_DATAGRAM_BYTES), peer=_peer_text(sender),
-                                  received=arrival)
+                request = replace(decode_request(data, ESTOP_DATAGRAM_BYTES), peer=peer, received=arrival)
             except ProtocolError as exc:
-                self._refuse(sock, sender, req_id if exc.id is None else exc.id, exc)
-                continue
-            estops.append((request, sender))
+                problem = exc
+                request = Request(URGENT_COMMAND, {}, req_id, peer=peer, received=arrival)
+            estops.append((request, sender, problem))
         if not estops:
             return False
         with self._count:
             self.estops += len(estops)
             self.latches += 1
-        first = next((r for r, _ in estops if "reason" in r.args), estops[0][0])
+        first = next((r for r, _, _ in estops if "reason" in r.args), estops[0][0])
         failure = None
         try:
-            result = self.handler.handle(replace(first, received=min(r.received for r, _ in estops)))
+            result = self.handler.handle(replace(first, received=min(r.received for r, _, _ in estops),
+                                                 preflagged=preflagged))
         except ProtocolError as exc:  # the RT loop did not take it (TIMEOUT)
             failure = exc
         except Exception as exc:
             log.exception("internal error while latching an e-stop datagram")
             failure = ProtocolError(INTERNAL, f"{type(exc).__name__}: {exc}")
-        if failure is not None:  # every sender hears why
-            for request, sender in estops:
-                self._send(sock, sender, encode_reply_error(request.id, failure.code, failure.message))
-            return True
         done = time.monotonic()
-        for request, sender in estops:
-            own = {**result, "latency_ms": (done - request.received) * 1e3} if len(estops) > 1 else result
-            self._send(sock, sender, encode_reply_ok(request.id, own))
+        for request, sender, problem in estops:
+            if failure is not None:
+                reply = encode_reply_error(request.id, failure.code, failure.message)
+            elif problem is not None:
+                with self._count:
+                    self.refused[problem.code] += 1
+                reply = encode_reply_error(request.id, problem.code, f"{problem.message}; the e-stop was "
+                                           f"latched anyway (mode {result.get('mode')})")
+            else:
+                own = {**result, "latency_ms": (done - request.received) * 1e3} if len(estops) > 1 else result
+                reply = encode_reply_ok(request.id, own)
+            self._send(sock, sender, reply)
         return True
 
     def _refuse(self, sock: socket.socket, sender: Any, req_id: int | None, exc: ProtocolError) -> None:

@@ -10,6 +10,7 @@ import time
 from collections import Counter
 
 import msgpack
+import numpy as np
 import pytest
 import zmq
 
@@ -526,26 +527,42 @@ def test_an_estop_datagram_is_latched_while_the_command_socket_reads_nothing(stu
     assert queued.poll(3000) and msgpack.unpackb(queued.recv_multipart()[1])["ok"]
 
 
-@pytest.mark.parametrize("frame, code", [
-    ({"cmd": "status", "id": 4}, P.BAD_REQUEST),
-    ({"cmd": "enable", "id": 4}, P.BAD_REQUEST),
-    ({"cmd": "reset", "id": 4, "args": {"pose": "rest"}}, P.BAD_REQUEST),
-    ({"cmd": "estop", "id": 4, "args": {"reason": 5}}, P.BAD_ARGS),
-    ({"cmd": "estop", "id": 4, "bogus": 1}, P.BAD_REQUEST),
-    (b"\xc1garbage", P.BAD_REQUEST),
-    (msgpack.packb([1, 2, 3]), P.BAD_REQUEST),
-    (msgpack.packb({"cmd": "estop", "args": {"reason": "x" * 200}, "pad": "y" * 3000}), P.TOO_LARGE),
+@pytest.mark.parametrize("frame", [
+    {"cmd": "status", "id": 4},
+    {"cmd": "enable", "id": 4},
+    {"cmd": "reset", "id": 4, "args": {"pose": "rest"}},
+    {"cmd": "start", "id": 4, "args": {"task": "circle"}},
+    b"\xc1garbage",
+    msgpack.packb([1, 2, 3]),
+    msgpack.packb("estop"),
+    b"",
 ])
-def test_the_estop_datagram_endpoint_refuses_anything_else_in_one_line(stuck, frame, code):
+def test_the_estop_datagram_endpoint_refuses_anything_else_in_one_line(stuck, frame):
     daemon, srv, datagrams, udp, _ = stuck
     daemon.mode = P.MODE_ENABLED
     reply = datagram_call(udp, frame)
-    assert not reply["ok"] and reply["error"]["code"] == code
-    assert "\n" not in reply["error"]["message"]
-    if isinstance(frame, dict) and frame["cmd"] != "estop":
-        assert "only estop" in reply["error"]["message"] and reply["id"] == 4
+    assert not reply["ok"] and reply["error"]["code"] == P.BAD_REQUEST
+    assert "\n" not in reply["error"]["message"] and "only estop" in reply["error"]["message"]
+    assert reply["id"] == (4 if isinstance(frame, dict) else None)
     assert daemon.handled == [] and daemon.mode == P.MODE_ENABLED  # nothing ran, nothing changed
-    assert datagrams.stats()["refused"] == {code: 1}
+    assert datagrams.stats()["refused"] == {P.BAD_REQUEST: 1}
+
+
+@pytest.mark.parametrize("frame, code", [
+    ({"cmd": "estop", "id": 4, "args": {"reason": 5}}, P.BAD_ARGS),
+    ({"cmd": "estop", "id": 4, "bogus": 1}, P.BAD_REQUEST),
+    ({"cmd": "estop", "id": 4, "args": {"reason": "x" * 200}, "pad": "y" * 3000}, P.TOO_LARGE),
+])
+def test_an_estop_datagram_with_a_bad_rest_still_stops_and_says_what_was_wrong(stuck, frame, code):
+    daemon, _, datagrams, udp, _ = stuck
+    daemon.mode = P.MODE_RUNNING
+    reply = datagram_call(udp, frame)
+    assert not reply["ok"] and reply["error"]["code"] == code and reply["id"] == 4
+    message = reply["error"]["message"]
+    assert "latched anyway (mode ESTOP)" in message and "\n" not in message
+    (request,) = daemon.handled
+    assert request.cmd == "estop" and request.args == {} and daemon.mode == P.MODE_ESTOP
+    assert datagrams.stats()["refused"] == {code: 1} and datagrams.stats()["estops"] == 1
 
 
 def test_a_garbage_flood_on_the_estop_endpoint_is_read_not_answered_and_an_estop_still_latches(stuck):
@@ -598,3 +615,47 @@ def test_a_busy_estop_port_raises_in_the_caller(stuck):
     again = server_module.EstopDatagramServer(FakeDaemon(), datagrams.endpoint)
     with pytest.raises(server_module.BindError, match="cannot bind udp://127.0.0.1:"):
         again.start()
+
+
+class FlagWatchingDaemon(FakeDaemon):
+    """Records, for each e-stop, whether the cycle's flag was already set when the handler ran."""
+
+    def __init__(self, state):
+        super().__init__()
+        self.state = state
+        self.flag_at_handle = []
+
+    def handle(self, req):
+        self.flag_at_handle.append(float(self.state[2]))
+        return super().handle(req)
+
+
+def test_with_the_daemons_flag_the_thread_sets_it_before_python_sees_the_datagram():
+    """`EstopFlag`: the compiled wait sets the cycle's flag on a datagram that begins with cmd =
+    estop and notes the e-stops taken and the cycle then; an e-stop with `cmd` later in its map
+    takes the handler's path (flag not set beforehand); other datagrams never set it."""
+    state = np.zeros(8)
+    state[5], state[1] = 3.0, 1234.0  # e-stops taken so far, the cycle counter
+    daemon = FlagWatchingDaemon(state)
+    datagrams = server_module.EstopDatagramServer(daemon, "udp://127.0.0.1:0", poll_s=0.01,
+                                                  flag=server_module.EstopFlag(state, 2, 5, 1))
+    datagrams.start()
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.settimeout(3.0)
+    udp.connect(P.udp_address(datagrams.endpoint))
+    try:
+        assert datagram_call(udp, {"cmd": "status", "id": 1})["error"]["code"] == P.BAD_REQUEST
+        assert state[2] == 0.0  # not an e-stop: the flag stays clear
+        before = time.monotonic()
+        assert datagram_call(udp, {"cmd": "estop", "id": 2})["ok"]
+        assert daemon.flag_at_handle == [1.0]
+        (request,) = daemon.handled
+        taken, cycle, flagged = request.preflagged
+        assert (taken, cycle) == (3.0, 1234) and before <= flagged <= time.monotonic()
+        assert request.received <= flagged
+        state[2] = 0.0
+        assert datagram_call(udp, {"id": 3, "cmd": "estop"})["ok"]  # valid, but cmd is not first
+        assert daemon.flag_at_handle == [1.0, 0.0] and daemon.handled[1].preflagged is None
+    finally:
+        udp.close()
+        datagrams.stop()
