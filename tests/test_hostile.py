@@ -16,7 +16,9 @@ import pytest
 import zmq
 from rtd import Daemon, assert_gap_free, children, plant_children, running
 
+from hmi.client import Client
 from itbot.bench_hostile import rss_mb
+from rt_core.protocol import estop_endpoint_for
 
 pytestmark = pytest.mark.slow
 
@@ -102,9 +104,33 @@ def test_idle_connections_beyond_the_cap_are_cut_and_a_new_client_gets_in(d):
         assert s["connections"]["open"]["commands"] <= 32 + 8  # the cap, plus what arrived in the last look
         d._new_req()
         assert d.status()["running"]
+        with Client(d.cmd, timeout=5.0) as panel:  # the e-stop datagram needs no connection at all
+            assert panel.estop("connections held")["mode"] == "ESTOP"
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_a_flood_on_the_estop_port_is_refused_and_its_estops_still_latch(d):
+    """Garbage and another command's requests sent to the e-stop datagram port as fast as one socket
+    sends them: all refused, none executed, and an HMI's e-stop sent meanwhile is latched there."""
+    before = d.status()
+    floods = [attack("datagram-flood", estop_endpoint_for(d.cmd), kind) for kind in ("garbage", "status")]
+    try:
+        time.sleep(0.5)
+        with Client(d.cmd, timeout=5.0) as panel:
+            results = [panel.estop("during a flood") for _ in range(5)]
+    finally:
+        for proc in floods:
+            proc.kill()
+            proc.wait()
+    after = d.status()
+    assert all(r["mode"] == "ESTOP" for r in results) and after["mode"] == "ESTOP"
+    datagrams = after["estop_datagrams"]
+    assert datagrams["estops"] - before["estop_datagrams"]["estops"] >= 5  # (resends count too)
+    assert datagrams["refused"]["BAD_REQUEST"] > 100 and datagrams["unanswered"] > 0
+    assert after["commands"]["urgent"] == before["commands"]["urgent"]  # none fell back to the command socket
+    assert after["running"]
 
 
 def test_too_few_descriptors_for_the_connection_limits_refuses_to_start(tmp_path):
@@ -152,10 +178,14 @@ def test_a_request_flood_is_held_to_the_budget_and_sigterm_still_ends_it_at_once
     proc = attack("requests", d.cmd, "100", "get_config")
     t0 = time.monotonic()
     replies = []
-    while time.monotonic() < t0 + 3.0:
-        for cmd in ("heartbeat", "estop"):
-            replies.append(d.call(cmd))
-        time.sleep(0.05)
+    with Client(d.cmd, timeout=5.0) as panel:  # its e-stops go as datagrams
+        while time.monotonic() < t0 + 3.0:
+            for cmd in ("heartbeat", "estop"):
+                replies.append(d.call(cmd))
+            replies.append({"ok": panel.estop()["mode"] == "ESTOP"})
+            time.sleep(0.05)
+    datagrams = d.status()["estop_datagrams"]
+    assert datagrams["estops"] >= len(replies) // 3 and datagrams["refused"] == {}  # (resends count too)
     exit_s = sigterm(d)
     elapsed = time.monotonic() - t0
     proc.send_signal(signal.SIGTERM)
