@@ -659,3 +659,46 @@ def test_with_the_daemons_flag_the_thread_sets_it_before_python_sees_the_datagra
     finally:
         udp.close()
         datagrams.stop()
+
+
+def test_random_datagrams_never_reach_the_handler_unless_their_cmd_is_estop(stuck):
+    """Random bytes, maps with every command name, and mutations of a valid e-stop (bytes cut,
+    flipped, appended): every datagram is read and counted, the thread survives, and the handler
+    sees an e-stop exactly for those whose `cmd` the peek reads as estop."""
+    daemon, _, datagrams, udp, _ = stuck
+    rng = np.random.default_rng(14)
+    valid = msgpack.packb({"cmd": "estop", "id": 1, "client": "fuzz", "args": {"reason": "r"}})
+    frames = [rng.bytes(int(rng.integers(1, 64))) for _ in range(100)]
+    frames += [msgpack.packb({"cmd": cmd, "id": k}) for k, cmd in enumerate(P.COMMANDS)]
+    for _ in range(150):
+        frame = bytearray(valid)
+        k = int(rng.integers(0, len(frame)))
+        op = rng.integers(0, 3)
+        if op == 0:
+            frame = frame[:k]
+        elif op == 1:
+            frame[k] ^= 1 << int(rng.integers(0, 8))
+        else:
+            frame += rng.bytes(int(rng.integers(1, 16)))
+        frames.append(bytes(frame))
+    frames = [f for f in frames if f]
+    estops = sum(P.peek_request(f)[0] == "estop" for f in frames)
+    for frame in frames:
+        udp.send(frame)
+        time.sleep(0.0005)  # within the socket's queue; the count below needs no datagram lost
+    deadline = time.monotonic() + 10
+    while datagrams.stats()["datagrams"] < len(frames) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stats = datagrams.stats()
+    assert stats["datagrams"] == len(frames) and datagrams.running
+    assert stats["estops"] == estops > 0 and {r.cmd for r in daemon.handled} == {"estop"}
+    assert sum(stats["refused"].values()) == len(frames) - estops + sum(
+        1 for f in frames if P.peek_request(f)[0] == "estop" and not _strictly_valid(f))
+
+
+def _strictly_valid(frame):
+    try:
+        P.decode_request(frame, P.ESTOP_DATAGRAM_BYTES)
+    except P.ProtocolError:
+        return False
+    return True
