@@ -44,7 +44,6 @@ import logging
 import math
 import os
 import queue
-import select
 import socket
 import struct
 import sys
@@ -587,33 +586,52 @@ _RECV.restype = ctypes.c_ssize_t
 _CLOCK_GETTIME = _LIBC.clock_gettime
 _CLOCK_GETTIME.argtypes, _CLOCK_GETTIME.restype = [ctypes.c_int, ctypes.c_void_p], ctypes.c_int
 _CLOCK_MONOTONIC = time.CLOCK_MONOTONIC if hasattr(time, "CLOCK_MONOTONIC") else 1
+_MSG_PEEK, _MSG_DONTWAIT = socket.MSG_PEEK, socket.MSG_DONTWAIT
+ESTOP_DISCARD_MAX = 65536  # datagrams one call may discard before it returns (to see a stop request)
 
 
 @njit
 def estop_arrival_k(poll: Any, recv: Any, clock_gettime: Any, fd: int, pollfd: np.ndarray, peeked: np.ndarray,
                     first_entry: np.ndarray, state: np.ndarray, where: np.ndarray, noted: np.ndarray,
-                    timeout_ms: int) -> int:
-    """Wait up to `timeout_ms` for a datagram on `fd` without Python's interpreter lock (libc's poll
-    and recv, called from compiled code); when the first one waiting begins with a msgpack map whose
-    first entry is `cmd = "estop"`, set the RT cycle's e-stop flag `state[where[0]]` at once, after
-    noting the e-stops taken so far `state[where[1]]`, the cycle counter `state[where[2]]` and the
-    time (CLOCK_MONOTONIC, s) in `noted`. The datagram stays queued (MSG_PEEK) for the Python side.
-    Returns 1 when it set the flag, 0 for another datagram, -1 when none came."""
+                    bucket: np.ndarray, timeout_ms: int) -> int:
+    """Wait up to `timeout_ms` for a datagram on `fd` and sort what is waiting, without Python's
+    interpreter lock (libc's poll and recv, called from compiled code). A datagram beginning with a
+    msgpack map whose first entry is `cmd = "estop"`: when `where[3]`, set the RT cycle's e-stop flag
+    `state[where[0]]` at once, after noting the e-stops taken so far `state[where[1]]`, the cycle
+    counter `state[where[2]]` and the time (CLOCK_MONOTONIC, s) in `noted`; return 1 (0 without a
+    flag to set). Any other datagram takes a token of the error-reply bucket (`bucket`: tokens, last
+    refill s, rate /s, discarded count) and returns 0 for the Python side to answer; with no token
+    left it is read and discarded here (counted), at the cost of one recv, and the next one looked
+    at. The datagram returned on stays queued (MSG_PEEK). -1: nothing (any more) waiting."""
     pollfd[0] = fd | (1 << 32)  # struct pollfd {int fd; short events = POLLIN; short revents = 0}
     if poll(pollfd.ctypes, 1, timeout_ms) <= 0:
         return -1
-    n = recv(fd, peeked.ctypes, peeked.size, 2)  # MSG_PEEK
-    if n < first_entry.size + 1 or peeked[0] < 0x81 or peeked[0] > 0x8F:
-        return 0
-    for i in range(first_entry.size):
-        if peeked[1 + i] != first_entry[i]:
+    for _ in range(ESTOP_DISCARD_MAX):  # bounded, so the thread sees a stop request
+        n = recv(fd, peeked.ctypes, peeked.size, _MSG_PEEK | _MSG_DONTWAIT)
+        if n < 0:
+            return -1  # drained (EAGAIN), or an error the Python side's read will report
+        clock_gettime(_CLOCK_MONOTONIC, pollfd.ctypes)  # struct timespec {sec; nsec} over pollfd[0:2]
+        now = pollfd[0] + pollfd[1] * 1e-9
+        estop = n >= first_entry.size + 1 and 0x81 <= peeked[0] <= 0x8F
+        for i in range(first_entry.size):
+            if estop and peeked[1 + i] != first_entry[i]:
+                estop = False
+        if estop:
+            if where[3] == 0:
+                return 0
+            noted[0] = state[where[1]]
+            noted[1] = state[where[2]]
+            state[where[0]] = 1.0
+            noted[2] = now
+            return 1
+        bucket[0] = min(bucket[2], bucket[0] + (now - bucket[1]) * bucket[2])
+        bucket[1] = now
+        if bucket[0] >= 1.0:
+            bucket[0] -= 1.0
             return 0
-    noted[0] = state[where[1]]
-    noted[1] = state[where[2]]
-    state[where[0]] = 1.0
-    clock_gettime(_CLOCK_MONOTONIC, pollfd.ctypes)  # struct timespec {sec; nsec} over pollfd[0:2]
-    noted[2] = pollfd[0] + pollfd[1] * 1e-9
-    return 1
+        recv(fd, peeked.ctypes, peeked.size, _MSG_DONTWAIT)  # beyond the reply rate: discarded
+        bucket[3] += 1.0
+    return -1
 
 
 @dataclass(frozen=True)
@@ -628,10 +646,8 @@ class EstopFlag:
     cycle: int
 
 SO_TIMESTAMPNS = 35  # Linux (asm-generic/socket.h): the kernel's receive time of each datagram
-ESTOP_BATCH = 256  # datagrams read per wake-up: the e-stops among them share one latch
-ESTOP_ERROR_RATE = 50.0  # error replies per second at most; garbage beyond gets none (and costs a read)
+ESTOP_ERROR_RATE = 50.0  # error replies per second at most (and the burst); beyond, refused unanswered
 ESTOP_RECEIVE_BUFFER = 256 << 10  # bytes the kernel queues for the socket; beyond, datagrams are dropped
-ESTOP_FLOOD_REST_S = 1e-3  # s the thread rests after a full batch with no e-stop in it (a garbage flood)
 
 
 def estop_datagram_endpoint(setting: str, command_endpoint: str) -> str | None:
@@ -662,16 +678,16 @@ class EstopDatagramServer:
 
     A datagram is the command socket's request frame, msgpack `{"cmd": "estop", ...}` of at most
     ESTOP_DATAGRAM_BYTES; the reply (one datagram, to the sender) is the command socket's reply to
-    it. Its `cmd` is read before anything is decoded: anything but an e-stop gets one BAD_REQUEST
-    line and changes nothing (error replies are rate-limited: a garbage flood is read, not
-    answered); an e-stop whose rest is invalid (a bad reason) still stops, and its reply says what
-    was wrong. The e-stops of one wake-up share one latch. The kernel stamps each datagram's
-    arrival (SO_TIMESTAMPNS): `received`, and so the reply's `latency_ms`, count from it.
-
-    With `flag` (the daemon's), the thread waits in compiled code without Python's interpreter lock
-    (`estop_arrival_k`) and sets the cycle's e-stop flag itself the moment a datagram beginning with
-    `cmd = "estop"` arrives: the time the flag takes is then the thread's wake-up, not how long the
-    lock is held by other threads (under load, by threads the scheduler has preempted)."""
+    it. The thread waits in compiled code without Python's interpreter lock (`estop_arrival_k`): a
+    datagram beginning with `cmd = "estop"` has the cycle's e-stop flag set there and then (with the
+    daemon's `flag`), so the flag takes the thread's wake-up, not however long other threads hold
+    the lock (under load, threads the scheduler has preempted); anything else is passed on to be
+    answered while the error-reply rate allows (ESTOP_ERROR_RATE) and read and discarded there
+    beyond it, so a flood costs one recv per datagram and no Python. Python then reads the datagram:
+    anything but an e-stop gets one BAD_REQUEST line and changes nothing; an e-stop whose rest is
+    invalid (a bad reason) still stops, and its reply says what was wrong. E-stops are latched and
+    answered one after the other. The kernel stamps each datagram's arrival (SO_TIMESTAMPNS):
+    `received`, and so the reply's `latency_ms`, count from it."""
 
     def __init__(self, handler: CommandHandler, endpoint: str, *, poll_s: float = 0.05,
                  priority: int | None = None, flag: EstopFlag | None = None) -> None:
@@ -680,21 +696,20 @@ class EstopDatagramServer:
         self._pollfd = np.zeros(2, np.int64)
         self._peeked = np.zeros(ESTOP_DATAGRAM_BYTES + 1, np.uint8)
         self._noted = np.zeros(3)
-        self._where = np.array([flag.request, flag.taken, flag.cycle] if flag else [0, 0, 0], np.int64)
+        self._state = flag.state if flag else np.zeros(1)
+        self._where = np.array([flag.request, flag.taken, flag.cycle, 1] if flag else [0, 0, 0, 0], np.int64)
+        self._bucket = np.array([ESTOP_ERROR_RATE, time.monotonic(), ESTOP_ERROR_RATE, 0.0])
         self.priority = priority  # SCHED_FIFO priority of its thread (the daemon's --priority - 1)
         self.priority_applied: str | None = None
         self._address = udp_address(endpoint)
         self._poll_s = poll_s
         self._socket: socket.socket | None = None
         self._worker = WorkerThread(self._serve, "itbot-estop", "e-stop datagram server")
-        self._errors = RateLimiter(ESTOP_ERROR_RATE, round(ESTOP_ERROR_RATE))
         self._count = threading.Lock()
         self.endpoint: str | None = None
         self.datagrams = 0
         self.estops = 0
-        self.latches = 0
         self.refused: Counter[str] = Counter()
-        self.unanswered = 0  # refusals beyond the error-reply rate
         self.kernel_timestamps = False
 
     def start(self) -> None:
@@ -717,8 +732,7 @@ class EstopDatagramServer:
             raise BindError(f"udp://{host}:{port}", err) from None
         sock.setblocking(False)
         self._socket = sock
-        if self.flag is not None:
-            self._wait_arrival(0)  # compiled (or loaded from the cache) here, not at the first e-stop
+        self._wait_arrival(0)  # compiled (or loaded from the cache) here, not at the first e-stop
         bound_host, bound_port = sock.getsockname()[:2]
         self.endpoint = f"udp://{'[' + bound_host + ']' if ':' in bound_host else bound_host}:{bound_port}"
 
@@ -730,51 +744,43 @@ class EstopDatagramServer:
         return self._worker.running
 
     def stats(self) -> dict[str, Any]:
-        """Datagrams read, e-stops among them, latches they shared, refusals by code, refusals left
-        unanswered (beyond the error-reply rate)."""
+        """Datagrams read, e-stops among them, refusals answered by code, refusals discarded
+        unanswered (beyond the error-reply rate), whether the kernel stamps arrivals, the thread's
+        scheduling."""
+        unanswered = int(self._bucket[3])
         with self._count:
-            return {"endpoint": self.endpoint, "datagrams": self.datagrams, "estops": self.estops,
-                    "latches": self.latches, "refused": dict(self.refused), "unanswered": self.unanswered,
+            return {"endpoint": self.endpoint, "datagrams": self.datagrams + unanswered,
+                    "estops": self.estops, "refused": dict(self.refused), "unanswered": unanswered,
                     "kernel_timestamps": self.kernel_timestamps, "priority": self.priority_applied}
 
     def _serve(self) -> None:
         sock = self._socket
         assert sock is not None
-        ready = select.poll()
-        ready.register(sock, select.POLLIN)
         self._go_realtime()
         timeout_ms = round(self._poll_s * 1e3)
         try:
             while not self._worker.stopping.is_set():
-                preflagged = None
-                if self.flag is None:
-                    if not ready.poll(timeout_ms):
-                        continue
-                else:
-                    arrived = self._wait_arrival(timeout_ms)
-                    if arrived < 0:
-                        continue
-                    if arrived == 1:
-                        preflagged = (float(self._noted[0]), int(self._noted[1]), float(self._noted[2]))
-                batch = []
-                while len(batch) < ESTOP_BATCH:
-                    try:
-                        datagram = self._receive(sock)
-                    except BlockingIOError:
-                        break
-                    if datagram is not None:
-                        batch.append(datagram)
-                if not self._answer(sock, batch, preflagged) and len(batch) == ESTOP_BATCH:
-                    time.sleep(ESTOP_FLOOD_REST_S)  # a flood of refusals: leave the cores to the others
+                arrived = self._wait_arrival(timeout_ms)
+                if arrived < 0:
+                    continue
+                preflagged = (float(self._noted[0]), int(self._noted[1]), float(self._noted[2])) \
+                    if arrived == 1 else None
+                try:
+                    datagram = self._receive(sock)
+                except BlockingIOError:
+                    continue
+                if datagram is not None:
+                    self._answer(sock, datagram, preflagged)
         finally:
             sock.close()
             self._socket = None
 
     def _wait_arrival(self, timeout_ms: int) -> int:
-        """`estop_arrival_k` on this socket: 1 the flag is set, 0 another datagram, -1 none came."""
+        """`estop_arrival_k` on this socket: 1 an e-stop is waiting and the flag is set, 0 a datagram
+        for `_answer` is waiting, -1 none is."""
         return estop_arrival_k(_POLL, _RECV, _CLOCK_GETTIME, self._socket.fileno(), self._pollfd,
-                               self._peeked, ESTOP_FIRST_ENTRY, self.flag.state, self._where, self._noted,
-                               timeout_ms)
+                               self._peeked, ESTOP_FIRST_ENTRY, self._state, self._where, self._noted,
+                               self._bucket, timeout_ms)
 
     def _receive(self, sock: socket.socket) -> tuple[bytes, Any, float, bool] | None:
         """One datagram: (bytes, sender, arrival as time.monotonic, truncated); None for a read that
@@ -805,69 +811,51 @@ class EstopDatagramServer:
         except (OSError, AttributeError) as exc:
             self.priority_applied = f"refused: {exc}"
 
-    def _answer(self, sock: socket.socket, batch: list[tuple[bytes, Any, float, bool]],
-                preflagged: tuple[float, int, float] | None = None) -> bool:
-        """Refuse what is not an e-stop, latch the e-stops once (the first of the batch already
-        flagged when `preflagged`), answer each; whether any came. A datagram whose `cmd` is estop
-        stops the robot even when the rest of it is invalid: that is reported, the stop stands."""
-        estops = []
-        for data, sender, arrival, truncated in batch:
-            with self._count:
-                self.datagrams += 1
-            cmd, req_id = peek_request(data)
-            if cmd != URGENT_COMMAND:
-                self._refuse(sock, sender, req_id, ProtocolError(
-                    BAD_REQUEST, f"this endpoint takes only estop, got {str(cmd)[:32]!r}; send other "
-                    "commands to the command endpoint"))
-                continue
-            peer, problem = _peer_text(sender), None
-            try:
-                if truncated:
-                    raise ProtocolError(TOO_LARGE, f"an e-stop datagram is at most {ESTOP_DATAGRAM_BYTES} "
-                                        "bytes")
-                request = replace(decode_request(data, ESTOP_DATAGRAM_BYTES), peer=peer, received=arrival)
-            except ProtocolError as exc:
-                problem = exc
-                request = Request(URGENT_COMMAND, {}, req_id, peer=peer, received=arrival)
-            estops.append((request, sender, problem))
-        if not estops:
-            return False
+    def _answer(self, sock: socket.socket, datagram: tuple[bytes, Any, float, bool],
+                preflagged: tuple[float, int, float] | None = None) -> None:
+        """Refuse what is not an e-stop; latch an e-stop (flagged already when `preflagged`) and
+        answer it. A datagram whose `cmd` is estop stops the robot even when the rest of it is
+        invalid: that is reported, the stop stands."""
+        data, sender, arrival, truncated = datagram
         with self._count:
-            self.estops += len(estops)
-            self.latches += 1
-        first = next((r for r, _, _ in estops if "reason" in r.args), estops[0][0])
-        failure = None
+            self.datagrams += 1
+        cmd, req_id = peek_request(data)
+        if cmd != URGENT_COMMAND:
+            self._refuse(sock, sender, req_id, ProtocolError(
+                BAD_REQUEST, f"this endpoint takes only estop, got {str(cmd)[:32]!r}; send other "
+                "commands to the command endpoint"))
+            return
+        peer, problem = _peer_text(sender), None
         try:
-            result = self.handler.handle(replace(first, received=min(r.received for r, _, _ in estops),
-                                                 preflagged=preflagged))
+            if truncated:
+                raise ProtocolError(TOO_LARGE, f"an e-stop datagram is at most {ESTOP_DATAGRAM_BYTES} bytes")
+            request = replace(decode_request(data, ESTOP_DATAGRAM_BYTES), peer=peer, received=arrival)
+        except ProtocolError as exc:
+            problem = exc
+            request = Request(URGENT_COMMAND, {}, req_id, peer=peer, received=arrival)
+        with self._count:
+            self.estops += 1
+        try:
+            result = self.handler.handle(replace(request, preflagged=preflagged))
         except ProtocolError as exc:  # the RT loop did not take it (TIMEOUT)
-            failure = exc
+            problem, result = exc, None
         except Exception as exc:
             log.exception("internal error while latching an e-stop datagram")
-            failure = ProtocolError(INTERNAL, f"{type(exc).__name__}: {exc}")
-        done = time.monotonic()
-        for request, sender, problem in estops:
-            if failure is not None:
-                reply = encode_reply_error(request.id, failure.code, failure.message)
-            elif problem is not None:
-                with self._count:
-                    self.refused[problem.code] += 1
-                reply = encode_reply_error(request.id, problem.code, f"{problem.message}; the e-stop was "
-                                           f"latched anyway (mode {result.get('mode')})")
-            else:
-                own = {**result, "latency_ms": (done - request.received) * 1e3} if len(estops) > 1 else result
-                reply = encode_reply_ok(request.id, own)
-            self._send(sock, sender, reply)
-        return True
+            problem, result = ProtocolError(INTERNAL, f"{type(exc).__name__}: {exc}"), None
+        if problem is None:
+            self._send(sock, sender, encode_reply_ok(request.id, result))
+            return
+        with self._count:
+            self.refused[problem.code] += 1
+        latched = f"; the e-stop was latched anyway (mode {result.get('mode')})" if result else ""
+        self._send(sock, sender, encode_reply_error(request.id, problem.code, problem.message + latched))
 
     def _refuse(self, sock: socket.socket, sender: Any, req_id: int | None, exc: ProtocolError) -> None:
+        """Answer a datagram that is not an e-stop (within the error-reply rate: the compiled wait
+        discards those beyond it unread)."""
         with self._count:
             self.refused[exc.code] += 1
-            allowed = self._errors.allow("errors")
-            if not allowed:
-                self.unanswered += 1
-        if allowed:
-            self._send(sock, sender, encode_reply_error(req_id, exc.code, exc.message))
+        self._send(sock, sender, encode_reply_error(req_id, exc.code, exc.message))
 
     @staticmethod
     def _send(sock: socket.socket, sender: Any, reply: bytes) -> None:

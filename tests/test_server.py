@@ -582,12 +582,12 @@ def test_a_garbage_flood_on_the_estop_endpoint_is_read_not_answered_and_an_estop
             answered += 1
     assert latched["id"] == 77 and daemon.mode == P.MODE_ESTOP
     stats = datagrams.stats()
-    assert stats["datagrams"] == flood + 2 and stats["refused"][P.BAD_REQUEST] == flood + 1
-    assert stats["unanswered"] == flood + 1 - answered > 0  # beyond the error-reply rate: read, not answered
-    assert answered <= server_module.ESTOP_ERROR_RATE * 2 + 10
+    assert stats["datagrams"] == flood + 2 and stats["refused"][P.BAD_REQUEST] == answered
+    assert stats["unanswered"] == flood + 1 - answered > 0  # beyond the error-reply rate: discarded unread
+    assert answered <= server_module.ESTOP_ERROR_RATE * 2 + 10 and stats["estops"] == 1
 
 
-def test_estop_datagrams_waiting_together_share_one_latch(stuck):
+def test_estop_datagrams_waiting_behind_a_slow_latch_are_each_latched_and_answered(stuck):
     daemon, _, datagrams, udp, _ = stuck
     daemon.hold_estop.set()  # the first latch takes long; three more e-stops arrive meanwhile
     udp.send(msgpack.packb({"cmd": "estop", "id": 1}))
@@ -605,9 +605,8 @@ def test_estop_datagrams_waiting_together_share_one_latch(stuck):
     for s in others:
         s.close()
     assert [r["id"] for r in replies] == [2, 3, 4] and all(r["ok"] for r in replies)
-    assert [r.cmd for r in daemon.handled] == ["estop", "estop"]  # the three waiting shared one latch
-    assert daemon.handled[1].args == {"reason": "panel 2"}
-    assert datagrams.stats()["latches"] == 2 and datagrams.stats()["estops"] == 4
+    assert [r.args.get("reason") for r in daemon.handled] == [None, "panel 2", "panel 3", "panel 4"]
+    assert datagrams.stats()["estops"] == 4
 
 
 def test_a_busy_estop_port_raises_in_the_caller(stuck):
@@ -691,14 +690,8 @@ def test_random_datagrams_never_reach_the_handler_unless_their_cmd_is_estop(stuc
         time.sleep(0.01)
     stats = datagrams.stats()
     assert stats["datagrams"] == len(frames) and datagrams.running
-    assert stats["estops"] == estops > 0 and {r.cmd for r in daemon.handled} == {"estop"}
-    assert sum(stats["refused"].values()) == len(frames) - estops + sum(
-        1 for f in frames if P.peek_request(f)[0] == "estop" and not _strictly_valid(f))
-
-
-def _strictly_valid(frame):
-    try:
-        P.decode_request(frame, P.ESTOP_DATAGRAM_BYTES)
-    except P.ProtocolError:
-        return False
-    return True
+    first_entry = sum(0x81 <= f[0] <= 0x8F and f[1:11] == b"\xa3cmd\xa5estop" for f in frames)
+    # those beginning with cmd = estop always reach the handler; an e-stop with cmd later does while
+    # the error-reply rate lets non-e-stop-looking datagrams through
+    assert 0 < first_entry <= stats["estops"] <= estops and {r.cmd for r in daemon.handled} == {"estop"}
+    assert stats["unanswered"] + sum(stats["refused"].values()) >= len(frames) - estops
