@@ -336,7 +336,13 @@ class Scenario:
                                      stdout=self.log, stderr=subprocess.STDOUT, preexec_fn=limit)
         self.ctx = zmq.Context()
         self.attacker: subprocess.Popen | None = None
-        self._wait_running()
+        try:
+            self._wait_running()
+        except BaseException:  # a daemon that did not come up (or a Ctrl-C) is not left behind
+            self.proc.kill()
+            self.proc.wait()
+            self.log.close()
+            raise
         self._status_sock = self._req()  # connected before any attack: a connection the guard keeps
         self.snapshots: list[tuple[float, dict[str, float], dict[str, Any]]] = []  # time, CPU, guard
         self.rss = RssSampler(self.proc.pid)
