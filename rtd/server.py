@@ -36,20 +36,27 @@ The RT loop never touches this socket; the handler passes commands to it through
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import heapq
 import itertools
 import logging
 import math
+import os
 import queue
+import socket
+import struct
+import sys
 import threading
 import time
 from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
+import numpy as np
 import zmq
 
+from model.jit import njit
 from rtd.connguard import ConnectionGuard
 from rtd.security import (
     BUSY_HOLD_S,
@@ -66,6 +73,7 @@ from wire.protocol import (
     BUSY,
     COMMANDS,
     DEFAULT_COMMAND_ENDPOINT,
+    ESTOP_DATAGRAM_BYTES,
     INTERNAL,
     MAX_REQUEST_BYTES,
     RATE_LIMITED,
@@ -76,8 +84,10 @@ from wire.protocol import (
     decode_request,
     encode_reply_error,
     encode_reply_ok,
+    estop_endpoint_for,
     is_local_endpoint,
     peek_request,
+    udp_address,
 )
 from wire.worker import WorkerThread
 
@@ -562,3 +572,298 @@ def _frame_property(frame: zmq.Frame, name: str) -> str | None:
         return frame.get(name) or None
     except zmq.ZMQError:
         return None
+
+
+# ---------------------------------------------------------------- the e-stop datagram endpoint
+
+ESTOP_FIRST_ENTRY = np.frombuffer(b"\xa3cmd\xa5estop", np.uint8)  # after a fixmap header: cmd = "estop"
+_LIBC = ctypes.CDLL(None, use_errno=True)
+_POLL = _LIBC.poll
+_POLL.argtypes, _POLL.restype = [ctypes.c_void_p, ctypes.c_ulong, ctypes.c_int], ctypes.c_int
+_RECV = _LIBC.recv
+_RECV.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+_RECV.restype = ctypes.c_ssize_t
+_CLOCK_GETTIME = _LIBC.clock_gettime
+_CLOCK_GETTIME.argtypes, _CLOCK_GETTIME.restype = [ctypes.c_int, ctypes.c_void_p], ctypes.c_int
+_CLOCK_MONOTONIC = time.CLOCK_MONOTONIC if hasattr(time, "CLOCK_MONOTONIC") else 1
+_MSG_PEEK, _MSG_DONTWAIT = socket.MSG_PEEK, socket.MSG_DONTWAIT
+ESTOP_DISCARD_MAX = 65536  # datagrams one call may discard before it returns (to see a stop request)
+
+
+@njit
+def estop_arrival_k(poll: Any, recv: Any, clock_gettime: Any, fd: int, pollfd: np.ndarray, peeked: np.ndarray,
+                    first_entry: np.ndarray, state: np.ndarray, where: np.ndarray, noted: np.ndarray,
+                    bucket: np.ndarray, timeout_ms: int) -> int:
+    """Wait up to `timeout_ms` for a datagram on `fd` and sort what is waiting, without Python's
+    interpreter lock (libc's poll and recv, called from compiled code). A datagram beginning with a
+    msgpack map whose first entry is `cmd = "estop"`: when `where[3]`, set the RT cycle's e-stop flag
+    `state[where[0]]` at once, after noting the e-stops taken so far `state[where[1]]`, the cycle
+    counter `state[where[2]]` and the time (CLOCK_MONOTONIC, s) in `noted`; return 1 (0 without a
+    flag to set). Any other datagram takes a token of the error-reply bucket (`bucket`: tokens, last
+    refill s, rate /s, discarded count) and returns 0 for the Python side to answer; with no token
+    left it is read and discarded here (counted), at the cost of one recv, and the next one looked
+    at. The datagram returned on stays queued (MSG_PEEK). -1: nothing (any more) waiting."""
+    pollfd[0] = fd | (1 << 32)  # struct pollfd {int fd; short events = POLLIN; short revents = 0}
+    if poll(pollfd.ctypes, 1, timeout_ms) <= 0:
+        return -1
+    for _ in range(ESTOP_DISCARD_MAX):  # bounded, so the thread sees a stop request
+        n = recv(fd, peeked.ctypes, peeked.size, _MSG_PEEK | _MSG_DONTWAIT)
+        if n < 0:
+            return -1  # drained (EAGAIN), or an error the Python side's read will report
+        clock_gettime(_CLOCK_MONOTONIC, pollfd.ctypes)  # struct timespec {sec; nsec} over pollfd[0:2]
+        now = pollfd[0] + pollfd[1] * 1e-9
+        estop = n >= first_entry.size + 1 and 0x81 <= peeked[0] <= 0x8F
+        for i in range(first_entry.size):
+            if estop and peeked[1 + i] != first_entry[i]:
+                estop = False
+        if estop:
+            if where[3] == 0:
+                return 0
+            noted[0] = state[where[1]]
+            noted[1] = state[where[2]]
+            state[where[0]] = 1.0
+            noted[2] = now
+            return 1
+        bucket[0] = min(bucket[2], bucket[0] + (now - bucket[1]) * bucket[2])
+        bucket[1] = now
+        if bucket[0] >= 1.0:
+            bucket[0] -= 1.0
+            return 0
+        recv(fd, peeked.ctypes, peeked.size, _MSG_DONTWAIT)  # beyond the reply rate: discarded
+        bucket[3] += 1.0
+    return -1
+
+
+@dataclass(frozen=True)
+class EstopFlag:
+    """Where the RT cycle reads its e-stop request, for the datagram thread to set it itself: the
+    daemon's state vector and the indices of the flag, the count of e-stops taken and the cycle
+    counter (rt_core.cycle's D_ESTOP_REQ, D_ESTOP_COUNT, D_SEQ)."""
+
+    state: np.ndarray
+    request: int
+    taken: int
+    cycle: int
+
+SO_TIMESTAMPNS = 35  # Linux (asm-generic/socket.h): the kernel's receive time of each datagram
+ESTOP_ERROR_RATE = 50.0  # error replies per second at most (and the burst); beyond, refused unanswered
+ESTOP_RECEIVE_BUFFER = 256 << 10  # bytes the kernel queues for the socket; beyond, datagrams are dropped
+
+
+def estop_datagram_endpoint(setting: str, command_endpoint: str) -> str | None:
+    """Where the e-stop datagram server binds for `[daemon] estop_endpoint` = `setting` beside the
+    bound `command_endpoint`: "off" none; "auto" udp:// on the command endpoint's host and port
+    number (`wire.protocol.estop_endpoint_for`, what clients derive), on 127.0.0.1 when the
+    command endpoint is not loopback (the datagram has no CURVE: only this machine's clients get it
+    unless it is configured explicitly), none for ipc://; else `setting` itself."""
+    if setting == "off":
+        return None
+    if setting != "auto":
+        return setting
+    beside = estop_endpoint_for(command_endpoint)
+    if beside is None and command_endpoint.startswith("tcp://"):
+        return f"udp://127.0.0.1:{command_endpoint.rpartition(':')[2]}"
+    return beside
+
+
+class EstopDatagramServer:
+    """The e-stop's own path: one UDP socket and one thread that do nothing else.
+
+    Why: on the command socket an e-stop is answered ahead of anything queued, but it still reaches
+    the receiving thread only after ZeroMQ's I/O thread and fair queue have passed it along with
+    every other connection's frames, and that thread shares its time with the flood it reads (500
+    connections: e-stop round trip p99 26 ms, docs/RELIABILITY.md section 7). Here no connection
+    exists that a client could hold open or churn, the socket costs one descriptor, and the thread
+    sleeps in the kernel until a datagram comes.
+
+    A datagram is the command socket's request frame, msgpack `{"cmd": "estop", ...}` of at most
+    ESTOP_DATAGRAM_BYTES; the reply (one datagram, to the sender) is the command socket's reply to
+    it. The thread waits in compiled code without Python's interpreter lock (`estop_arrival_k`): a
+    datagram beginning with `cmd = "estop"` has the cycle's e-stop flag set there and then (with the
+    daemon's `flag`), so the flag takes the thread's wake-up, not however long other threads hold
+    the lock (under load, threads the scheduler has preempted); anything else is passed on to be
+    answered while the error-reply rate allows (ESTOP_ERROR_RATE) and read and discarded there
+    beyond it, so a flood costs one recv per datagram and no Python. Python then reads the datagram:
+    anything but an e-stop gets one BAD_REQUEST line and changes nothing; an e-stop whose rest is
+    invalid (a bad reason) still stops, and its reply says what was wrong. E-stops are latched and
+    answered one after the other. The kernel stamps each datagram's arrival (SO_TIMESTAMPNS):
+    `received`, and so the reply's `latency_ms`, count from it."""
+
+    def __init__(self, handler: CommandHandler, endpoint: str, *, poll_s: float = 0.05,
+                 priority: int | None = None, flag: EstopFlag | None = None) -> None:
+        self.handler = handler
+        self.flag = flag  # set by the thread itself, before Python sees the datagram (None: by the handler)
+        self._pollfd = np.zeros(2, np.int64)
+        self._peeked = np.zeros(ESTOP_DATAGRAM_BYTES + 1, np.uint8)
+        self._noted = np.zeros(3)
+        self._state = flag.state if flag else np.zeros(1)
+        self._where = np.array([flag.request, flag.taken, flag.cycle, 1] if flag else [0, 0, 0, 0], np.int64)
+        self._bucket = np.array([ESTOP_ERROR_RATE, time.monotonic(), ESTOP_ERROR_RATE, 0.0])
+        self.priority = priority  # SCHED_FIFO priority of its thread (the daemon's --priority - 1)
+        self.priority_applied: str | None = None
+        self._address = udp_address(endpoint)
+        self._poll_s = poll_s
+        self._socket: socket.socket | None = None
+        self._worker = WorkerThread(self._serve, "itbot-estop", "e-stop datagram server")
+        self._count = threading.Lock()
+        self.endpoint: str | None = None
+        self.datagrams = 0
+        self.estops = 0
+        self.refused: Counter[str] = Counter()
+        self.kernel_timestamps = False
+
+    def start(self) -> None:
+        """Bind in the caller's thread (a busy port raises BindError here), then serve in a new one."""
+        self._worker.start(self._bind)
+
+    def _bind(self) -> None:
+        host, port = self._address
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, ESTOP_RECEIVE_BUFFER)
+            if sys.platform.startswith("linux"):
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self.kernel_timestamps = True
+            sock.bind((host, port))
+        except OSError as exc:
+            sock.close()
+            err = zmq.ZMQError(exc.errno or 0, exc.strerror or str(exc))
+            raise BindError(f"udp://{host}:{port}", err) from None
+        sock.setblocking(False)
+        self._socket = sock
+        self._wait_arrival(0)  # compiled (or loaded from the cache) here, not at the first e-stop
+        bound_host, bound_port = sock.getsockname()[:2]
+        self.endpoint = f"udp://{'[' + bound_host + ']' if ':' in bound_host else bound_host}:{bound_port}"
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._worker.stop(timeout)
+
+    @property
+    def running(self) -> bool:
+        return self._worker.running
+
+    def stats(self) -> dict[str, Any]:
+        """Datagrams read, e-stops among them, refusals answered by code, refusals discarded
+        unanswered (beyond the error-reply rate), whether the kernel stamps arrivals, the thread's
+        scheduling."""
+        unanswered = int(self._bucket[3])
+        with self._count:
+            return {"endpoint": self.endpoint, "datagrams": self.datagrams + unanswered,
+                    "estops": self.estops, "refused": dict(self.refused), "unanswered": unanswered,
+                    "kernel_timestamps": self.kernel_timestamps, "priority": self.priority_applied}
+
+    def _serve(self) -> None:
+        sock = self._socket
+        assert sock is not None
+        self._go_realtime()
+        timeout_ms = round(self._poll_s * 1e3)
+        try:
+            while not self._worker.stopping.is_set():
+                arrived = self._wait_arrival(timeout_ms)
+                if arrived < 0:
+                    continue
+                preflagged = (float(self._noted[0]), int(self._noted[1]), float(self._noted[2])) \
+                    if arrived == 1 else None
+                try:
+                    datagram = self._receive(sock)
+                except BlockingIOError:
+                    continue
+                if datagram is not None:
+                    self._answer(sock, datagram, preflagged)
+        finally:
+            sock.close()
+            self._socket = None
+
+    def _wait_arrival(self, timeout_ms: int) -> int:
+        """`estop_arrival_k` on this socket: 1 an e-stop is waiting and the flag is set, 0 a datagram
+        for `_answer` is waiting, -1 none is."""
+        return estop_arrival_k(_POLL, _RECV, _CLOCK_GETTIME, self._socket.fileno(), self._pollfd,
+                               self._peeked, ESTOP_FIRST_ENTRY, self._state, self._where, self._noted,
+                               self._bucket, timeout_ms)
+
+    def _receive(self, sock: socket.socket) -> tuple[bytes, Any, float, bool] | None:
+        """One datagram: (bytes, sender, arrival as time.monotonic, truncated); None for a read that
+        failed (an ICMP error of an earlier reply, say); BlockingIOError when none is waiting."""
+        try:
+            data, ancillary, msg_flags, sender = sock.recvmsg(ESTOP_DATAGRAM_BYTES + 1, 64)
+        except BlockingIOError:
+            raise
+        except OSError:
+            return None
+        read = time.monotonic()
+        arrival = read
+        for level, kind, value in ancillary:
+            if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(value) >= 16:
+                sec, nsec = struct.unpack("qq", value[:16])
+                arrival = read - max(0.0, time.time() - (sec + nsec * 1e-9))
+        truncated = bool(msg_flags & socket.MSG_TRUNC) or len(data) > ESTOP_DATAGRAM_BYTES
+        return data, sender, arrival, truncated
+
+    def _go_realtime(self) -> None:
+        """SCHED_FIFO for this thread when a priority is given: it sleeps in the kernel but for the
+        microseconds an e-stop takes, and must then not wait for the machine's other work."""
+        if self.priority is None:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+            self.priority_applied = f"SCHED_FIFO {self.priority}"
+        except (OSError, AttributeError) as exc:
+            self.priority_applied = f"refused: {exc}"
+
+    def _answer(self, sock: socket.socket, datagram: tuple[bytes, Any, float, bool],
+                preflagged: tuple[float, int, float] | None = None) -> None:
+        """Refuse what is not an e-stop; latch an e-stop (flagged already when `preflagged`) and
+        answer it. A datagram whose `cmd` is estop stops the robot even when the rest of it is
+        invalid: that is reported, the stop stands."""
+        data, sender, arrival, truncated = datagram
+        with self._count:
+            self.datagrams += 1
+        cmd, req_id = peek_request(data)
+        if cmd != URGENT_COMMAND:
+            self._refuse(sock, sender, req_id, ProtocolError(
+                BAD_REQUEST, f"this endpoint takes only estop, got {str(cmd)[:32]!r}; send other "
+                "commands to the command endpoint"))
+            return
+        peer, problem = _peer_text(sender), None
+        try:
+            if truncated:
+                raise ProtocolError(TOO_LARGE, f"an e-stop datagram is at most {ESTOP_DATAGRAM_BYTES} bytes")
+            request = replace(decode_request(data, ESTOP_DATAGRAM_BYTES), peer=peer, received=arrival)
+        except ProtocolError as exc:
+            problem = exc
+            request = Request(URGENT_COMMAND, {}, req_id, peer=peer, received=arrival)
+        with self._count:
+            self.estops += 1
+        try:
+            result = self.handler.handle(replace(request, preflagged=preflagged))
+        except ProtocolError as exc:  # the RT loop did not take it (TIMEOUT)
+            problem, result = exc, None
+        except Exception as exc:
+            log.exception("internal error while latching an e-stop datagram")
+            problem, result = ProtocolError(INTERNAL, f"{type(exc).__name__}: {exc}"), None
+        if problem is None:
+            self._send(sock, sender, encode_reply_ok(request.id, result))
+            return
+        with self._count:
+            self.refused[problem.code] += 1
+        latched = f"; the e-stop was latched anyway (mode {result.get('mode')})" if result else ""
+        self._send(sock, sender, encode_reply_error(request.id, problem.code, problem.message + latched))
+
+    def _refuse(self, sock: socket.socket, sender: Any, req_id: int | None, exc: ProtocolError) -> None:
+        """Answer a datagram that is not an e-stop (within the error-reply rate: the compiled wait
+        discards those beyond it unread)."""
+        with self._count:
+            self.refused[exc.code] += 1
+        self._send(sock, sender, encode_reply_error(req_id, exc.code, exc.message))
+
+    @staticmethod
+    def _send(sock: socket.socket, sender: Any, reply: bytes) -> None:
+        try:
+            sock.sendto(reply, sender)
+        except OSError:  # the sender is gone or its buffer is full: a datagram may be lost
+            pass
+
+
+def _peer_text(sender: Any) -> str:
+    return f"{sender[0]}:{sender[1]}" if isinstance(sender, tuple) and len(sender) >= 2 else str(sender)

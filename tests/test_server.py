@@ -4,11 +4,13 @@ threads that answer what (an e-stop never waits), order per client, bounds."""
 from __future__ import annotations
 
 import math
+import socket
 import threading
 import time
 from collections import Counter
 
 import msgpack
+import numpy as np
 import pytest
 import zmq
 
@@ -440,3 +442,257 @@ def test_the_lease_holders_heartbeats_pass_a_flood_of_heartbeats(daemon):
     for sock in (holder, *flood, outsider):
         sock.close(0)
     ctx.destroy(linger=0)
+
+
+# ------------------------------------------------------------------ the e-stop datagram endpoint
+
+
+class StuckDaemon(FakeDaemon):
+    """A FakeDaemon whose `heartbeat` blocks until released: answered by the command server's
+    receiving thread itself, so while it blocks, nothing on the command socket is read, e-stops
+    included. `estop` blocks too while `hold_estop` is set (a latch the RT loop is slow to take)."""
+
+    def __init__(self):
+        super().__init__()
+        self.release = threading.Event()
+        self.stuck = threading.Event()
+        self.hold_estop = threading.Event()
+        self.estop_released = threading.Event()
+
+    def handle(self, req):
+        if req.cmd == "heartbeat":
+            self.stuck.set()
+            assert self.release.wait(10)
+        if req.cmd == "estop" and self.hold_estop.is_set():
+            assert self.estop_released.wait(10)
+        return super().handle(req)
+
+
+@pytest.fixture
+def stuck():
+    daemon = StuckDaemon()
+    srv = CommandServer(daemon, "tcp://127.0.0.1:*", poll_ms=10)
+    srv.start()
+    datagrams = server_module.EstopDatagramServer(daemon, P.estop_endpoint_for(srv.endpoint))
+    datagrams.start()
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.settimeout(3.0)
+    udp.connect(P.udp_address(datagrams.endpoint))
+    ctx = zmq.Context()
+    yield daemon, srv, datagrams, udp, ctx
+    daemon.release.set()
+    daemon.estop_released.set()
+    udp.close()
+    datagrams.stop()
+    srv.stop()
+    ctx.destroy(linger=0)
+
+
+def datagram_call(udp, frame):
+    udp.send(frame if isinstance(frame, bytes) else msgpack.packb(frame, use_bin_type=True))
+    return msgpack.unpackb(udp.recv(65536), raw=False)
+
+
+def test_the_estop_datagram_endpoint_sits_on_the_command_ports_number():
+    assert P.estop_endpoint_for("tcp://127.0.0.1:5555") == "udp://127.0.0.1:5555"
+    assert P.estop_endpoint_for("tcp://[::1]:6000") == "udp://[::1]:6000"
+    for none in ("ipc:///tmp/x", "tcp://10.1.2.3:5555", "tcp://127.0.0.1:*"):
+        assert P.estop_endpoint_for(none) is None
+    beside = server_module.estop_datagram_endpoint
+    assert beside("auto", "tcp://127.0.0.1:5555") == "udp://127.0.0.1:5555"
+    assert beside("auto", "tcp://0.0.0.0:5555") == "udp://127.0.0.1:5555"  # no CURVE: this machine only
+    assert beside("auto", "ipc:///tmp/c") is None
+    assert beside("off", "tcp://127.0.0.1:5555") is None
+    assert beside("udp://127.0.0.1:7000", "tcp://127.0.0.1:5555") == "udp://127.0.0.1:7000"
+
+
+def test_an_estop_datagram_is_latched_while_the_command_socket_reads_nothing(stuck):
+    """The command server's receiving thread is stuck (a keepalive whose handler blocks): its socket's
+    e-stop goes unanswered, the datagram's is latched and answered, with its kernel arrival time."""
+    daemon, srv, datagrams, udp, ctx = stuck
+    blocker = dealer(ctx, srv.endpoint)
+    send(blocker, "heartbeat", 1)
+    assert daemon.stuck.wait(3)
+    queued = dealer(ctx, srv.endpoint)
+    send(queued, "estop", 2)
+    assert not queued.poll(200)  # nothing on the command socket is read now, its e-stop included
+    sent = time.monotonic()
+    reply = datagram_call(udp, {"cmd": "estop", "id": 9, "client": "panel", "args": {"reason": "stuck"}})
+    assert reply["ok"] and reply["id"] == 9 and reply["result"]["mode"] == "ESTOP"
+    (request,) = [r for r in daemon.handled if r.cmd == "estop"]
+    assert request.args == {"reason": "stuck"} and request.client == "panel"
+    assert request.peer.startswith("127.0.0.1:")
+    assert sent - 1.0 < request.received <= time.monotonic()  # the kernel's stamp, on time.monotonic
+    assert datagrams.stats()["estops"] == 1 and srv.stats()["urgent"] == 0
+    daemon.release.set()  # the command socket's own e-stop is answered once its thread is free
+    assert queued.poll(3000) and msgpack.unpackb(queued.recv_multipart()[1])["ok"]
+
+
+@pytest.mark.parametrize("frame", [
+    {"cmd": "status", "id": 4},
+    {"cmd": "enable", "id": 4},
+    {"cmd": "reset", "id": 4, "args": {"pose": "rest"}},
+    {"cmd": "start", "id": 4, "args": {"task": "circle"}},
+    b"\xc1garbage",
+    msgpack.packb([1, 2, 3]),
+    msgpack.packb("estop"),
+    b"",
+])
+def test_the_estop_datagram_endpoint_refuses_anything_else_in_one_line(stuck, frame):
+    daemon, srv, datagrams, udp, _ = stuck
+    daemon.mode = S.MODE_ENABLED
+    reply = datagram_call(udp, frame)
+    assert not reply["ok"] and reply["error"]["code"] == P.BAD_REQUEST
+    assert "\n" not in reply["error"]["message"] and "only estop" in reply["error"]["message"]
+    assert reply["id"] == (4 if isinstance(frame, dict) else None)
+    assert daemon.handled == [] and daemon.mode == S.MODE_ENABLED  # nothing ran, nothing changed
+    assert datagrams.stats()["refused"] == {P.BAD_REQUEST: 1}
+
+
+@pytest.mark.parametrize("frame, code", [
+    ({"cmd": "estop", "id": 4, "args": {"reason": 5}}, P.BAD_ARGS),
+    ({"cmd": "estop", "id": 4, "bogus": 1}, P.BAD_REQUEST),
+    ({"cmd": "estop", "id": 4, "args": {"reason": "x" * 200}, "pad": "y" * 3000}, P.TOO_LARGE),
+])
+def test_an_estop_datagram_with_a_bad_rest_still_stops_and_says_what_was_wrong(stuck, frame, code):
+    daemon, _, datagrams, udp, _ = stuck
+    daemon.mode = S.MODE_RUNNING
+    reply = datagram_call(udp, frame)
+    assert not reply["ok"] and reply["error"]["code"] == code and reply["id"] == 4
+    message = reply["error"]["message"]
+    assert "latched anyway (mode ESTOP)" in message and "\n" not in message
+    (request,) = daemon.handled
+    assert request.cmd == "estop" and request.args == {} and daemon.mode == S.MODE_ESTOP
+    assert datagrams.stats()["refused"] == {code: 1} and datagrams.stats()["estops"] == 1
+
+
+def test_a_garbage_flood_on_the_estop_endpoint_is_read_not_answered_and_an_estop_still_latches(stuck):
+    daemon, _, datagrams, udp, _ = stuck
+    flood = 200
+    for k in range(flood):
+        udp.send(b"\xc1 %d" % k)
+    reply = datagram_call(udp, {"cmd": "status", "id": 1})  # the first error reply (the rest queue up)
+    assert reply["error"]["code"] == P.BAD_REQUEST
+    udp.send(msgpack.packb({"cmd": "estop", "id": 77}))
+    answered, latched = 1, None
+    while latched is None:
+        reply = msgpack.unpackb(udp.recv(65536), raw=False)
+        if reply["ok"]:
+            latched = reply
+        else:
+            answered += 1
+    assert latched["id"] == 77 and daemon.mode == S.MODE_ESTOP
+    stats = datagrams.stats()
+    assert stats["datagrams"] == flood + 2 and stats["refused"][P.BAD_REQUEST] == answered
+    assert stats["unanswered"] == flood + 1 - answered > 0  # beyond the error-reply rate: discarded unread
+    assert answered <= server_module.ESTOP_ERROR_RATE * 2 + 10 and stats["estops"] == 1
+
+
+def test_estop_datagrams_waiting_behind_a_slow_latch_are_each_latched_and_answered(stuck):
+    daemon, _, datagrams, udp, _ = stuck
+    daemon.hold_estop.set()  # the first latch takes long; three more e-stops arrive meanwhile
+    udp.send(msgpack.packb({"cmd": "estop", "id": 1}))
+    deadline = time.monotonic() + 3
+    while not daemon.handled and time.monotonic() < deadline:
+        time.sleep(0.005)
+    others = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(3)]
+    for k, s in enumerate(others, 2):
+        s.settimeout(3.0)
+        s.connect(P.udp_address(datagrams.endpoint))
+        s.send(msgpack.packb({"cmd": "estop", "id": k, "args": {"reason": f"panel {k}"}}))
+    daemon.estop_released.set()
+    assert msgpack.unpackb(udp.recv(65536))["id"] == 1
+    replies = [msgpack.unpackb(s.recv(65536), raw=False) for s in others]
+    for s in others:
+        s.close()
+    assert [r["id"] for r in replies] == [2, 3, 4] and all(r["ok"] for r in replies)
+    assert [r.args.get("reason") for r in daemon.handled] == [None, "panel 2", "panel 3", "panel 4"]
+    assert datagrams.stats()["estops"] == 4
+
+
+def test_a_busy_estop_port_raises_in_the_caller(stuck):
+    _, _, datagrams, _, _ = stuck
+    again = server_module.EstopDatagramServer(FakeDaemon(), datagrams.endpoint)
+    with pytest.raises(server_module.BindError, match="cannot bind udp://127.0.0.1:"):
+        again.start()
+
+
+class FlagWatchingDaemon(FakeDaemon):
+    """Records, for each e-stop, whether the cycle's flag was already set when the handler ran."""
+
+    def __init__(self, state):
+        super().__init__()
+        self.state = state
+        self.flag_at_handle = []
+
+    def handle(self, req):
+        self.flag_at_handle.append(float(self.state[2]))
+        return super().handle(req)
+
+
+def test_with_the_daemons_flag_the_thread_sets_it_before_python_sees_the_datagram():
+    """`EstopFlag`: the compiled wait sets the cycle's flag on a datagram that begins with cmd =
+    estop and notes the e-stops taken and the cycle then; an e-stop with `cmd` later in its map
+    takes the handler's path (flag not set beforehand); other datagrams never set it."""
+    state = np.zeros(8)
+    state[5], state[1] = 3.0, 1234.0  # e-stops taken so far, the cycle counter
+    daemon = FlagWatchingDaemon(state)
+    datagrams = server_module.EstopDatagramServer(daemon, "udp://127.0.0.1:0", poll_s=0.01,
+                                                  flag=server_module.EstopFlag(state, 2, 5, 1))
+    datagrams.start()
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.settimeout(3.0)
+    udp.connect(P.udp_address(datagrams.endpoint))
+    try:
+        assert datagram_call(udp, {"cmd": "status", "id": 1})["error"]["code"] == P.BAD_REQUEST
+        assert state[2] == 0.0  # not an e-stop: the flag stays clear
+        before = time.monotonic()
+        assert datagram_call(udp, {"cmd": "estop", "id": 2})["ok"]
+        assert daemon.flag_at_handle == [1.0]
+        (request,) = daemon.handled
+        taken, cycle, flagged = request.preflagged
+        assert (taken, cycle) == (3.0, 1234) and before <= flagged <= time.monotonic()
+        assert request.received <= flagged
+        state[2] = 0.0
+        assert datagram_call(udp, {"id": 3, "cmd": "estop"})["ok"]  # valid, but cmd is not first
+        assert daemon.flag_at_handle == [1.0, 0.0] and daemon.handled[1].preflagged is None
+    finally:
+        udp.close()
+        datagrams.stop()
+
+
+def test_random_datagrams_never_reach_the_handler_unless_their_cmd_is_estop(stuck):
+    """Random bytes, maps with every command name, and mutations of a valid e-stop (bytes cut,
+    flipped, appended): every datagram is read and counted, the thread survives, and the handler
+    sees an e-stop exactly for those whose `cmd` the peek reads as estop."""
+    daemon, _, datagrams, udp, _ = stuck
+    rng = np.random.default_rng(14)
+    valid = msgpack.packb({"cmd": "estop", "id": 1, "client": "fuzz", "args": {"reason": "r"}})
+    frames = [rng.bytes(int(rng.integers(1, 64))) for _ in range(100)]
+    frames += [msgpack.packb({"cmd": cmd, "id": k}) for k, cmd in enumerate(P.COMMANDS)]
+    for _ in range(150):
+        frame = bytearray(valid)
+        k = int(rng.integers(0, len(frame)))
+        op = rng.integers(0, 3)
+        if op == 0:
+            frame = frame[:k]
+        elif op == 1:
+            frame[k] ^= 1 << int(rng.integers(0, 8))
+        else:
+            frame += rng.bytes(int(rng.integers(1, 16)))
+        frames.append(bytes(frame))
+    frames = [f for f in frames if f]
+    estops = sum(P.peek_request(f)[0] == "estop" for f in frames)
+    for frame in frames:
+        udp.send(frame)
+        time.sleep(0.0005)  # within the socket's queue; the count below needs no datagram lost
+    deadline = time.monotonic() + 10
+    while datagrams.stats()["datagrams"] < len(frames) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stats = datagrams.stats()
+    assert stats["datagrams"] == len(frames) and datagrams.running
+    first_entry = sum(0x81 <= f[0] <= 0x8F and f[1:11] == b"\xa3cmd\xa5estop" for f in frames)
+    # those beginning with cmd = estop always reach the handler; an e-stop with cmd later does while
+    # the error-reply rate lets non-e-stop-looking datagrams through
+    assert 0 < first_entry <= stats["estops"] <= estops and {r.cmd for r in daemon.handled} == {"estop"}
+    assert stats["unanswered"] + sum(stats["refused"].values()) >= len(frames) - estops
