@@ -5,6 +5,9 @@ The dictionary mismatches are edits of the EPOS4 test dictionary (an object remo
 changed), the kind of difference a wrong or outdated vendor file shows.
 """
 
+import subprocess
+import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -107,6 +110,12 @@ def test_check_and_dry_run_against_maxons_dictionary(capsys, channel, tmp_path):
       "<subIndex>0x03</subIndex><label lang=\"en\">Holding brake rise time</label>"),
      "joint1 (node 1) 0x3158:01 Holding brake rise time: not in {xdd}, but the maxon-epos4 profile writes "
      "it"),
+    # maxon's files describe the EtherCAT variant too: an object flagged not available on CAN is missing
+    (('<label lang="en">Torque constant</label><dataType><type>UNSIGNED32</type></dataType><flagsIDRef '
+      'uniqueIDRef="AT_RW_BACKUP" />', '<label lang="en">Torque constant</label><dataType><type>UNSIGNED32'
+      '</type></dataType><flagsIDRef uniqueIDRef="AT_NO_CAN_RO" />'),
+     "joint1 (node 1) 0x3001:05 Torque constant: {xdd} has it for EtherCAT only (not available on CAN), but "
+     "the maxon-epos4 profile reads it"),
 ])
 def test_a_dictionary_mismatch_is_one_line_before_any_torque(capsys, channel, tmp_path, edit, message):
     cfg = epos4_config(tmp_path, EPOS4_XDD.replace(*edit))
@@ -147,6 +156,60 @@ def test_bad_input_is_one_line_and_exit_2(capsys, channel, tmp_path, toml, messa
         status, out, err = itbot(capsys, *argv)
         assert status == 2 and len(err) == 1 and message in err[0], err  # no stray library lines
         assert "Transfer aborted" not in err[0]
+
+
+def test_a_node_that_does_not_answer_leaves_the_other_drive_untouched(channel):
+    """Joint 2 configured on a node nobody answers: refused before anything is written to joint 1."""
+    drives = VirtualDrives(channel=channel, device="maxon-epos4")  # nodes 1 and 2
+    drives.start_thread()
+    try:
+        cfg = default_can_config().with_changes(channel=channel, sdo_timeout_s=0.05)
+        j1, j2 = cfg.joints
+        cfg = cfg.with_changes(joints=(j1, replace(j2, node_id=3)))
+        with pytest.raises(PlantError, match=r"no SDO answer from joint2 \(node 3\) for 0x1000"):
+            CanPlant(config=cfg, drives=drives).open()
+        axis = drives.axes[0]
+        assert axis.nmt == 0x7F and not axis.commands and axis.mode == 1 and axis.consumer is None
+        assert axis.stored(0x1017, 0) == 0 and axis.stored(0x1400, 1) == 0x201  # as powered up
+    finally:
+        drives.close()
+
+
+BAD_INPUT = {  # file name -> (its text, the CAN configuration's extra line, the one error line)
+    "profile": ("", '[joint1]\nprofile = "epos5"\n',
+                "[joint1] profile = 'epos5': unknown drive profile; valid: maxon-epos4, cia402-generic"),
+    "xdd": ("not xml", '[joint1]\ndictionary = "drive.xdd"\n',
+            "[joint1] dictionary: {dir}/drive.xdd: not a readable XDD file"),
+    "eds": ("[no such section", '[joint1]\ndictionary = "drive.eds"\n',
+            "[joint1] dictionary: {dir}/drive.eds: not a readable EDS file"),
+    "silent": ("", "sdo_timeout_s = 0.05\n", "no SDO answer from joint1 (node 1) for 0x1000"),  # no drives
+    "same-node": ("", "[joint2]\nnode_id = 1\n",
+                  "[joint1] and [joint2] node_id = 1: each drive needs its own node id"),
+}
+
+
+def test_bad_input_from_the_command_line(tmp_path):
+    """`itbot can check` and `itbot rt --plant can` as a user runs them (separate processes, emulated
+    EPOS4 on the virtual bus): one line on stderr naming the problem, nothing on stdout, exit 2."""
+    runs = {}
+    for case, (text, toml, _) in BAD_INPUT.items():
+        folder = tmp_path / case
+        folder.mkdir()
+        for name in ("drive.xdd", "drive.eds"):
+            (folder / name).write_text(text)
+        cfg = write(folder, "can.toml", toml)
+        for command in (["can", "check", "--config", cfg, "--channel", case],
+                        ["rt", "--plant", "can", "--can-config", cfg, "--can-channel", case,
+                         *rt_options(folder)]):
+            drives = [] if case == "silent" else ["--virtual-drive", "maxon-epos4"]
+            runs[case, command[0]] = subprocess.Popen(
+                [sys.executable, "-m", "itbot", *command, *drives],
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=folder)
+    for (case, command), process in runs.items():
+        out, err = process.communicate(timeout=120)
+        message = BAD_INPUT[case][2].format(dir=tmp_path / case)
+        assert process.returncode == 2 and out == "" and len(err.splitlines()) == 1, (case, command, err)
+        assert err.startswith(f"itbot {command}: error: ") and message in err, (case, command, err)
 
 
 @pytest.mark.parametrize("text", ["not xml at all", "<ProfileContainer><Profile/></ProfileContainer>"])

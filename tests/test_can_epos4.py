@@ -114,6 +114,30 @@ def test_xdd_import_gives_maxons_facts():
     assert od[0x6071].pdo_direction == "rx" and od[0x6064].pdo_direction == "tx"
     assert od[0x6076].pdo_direction == "" and od[0x6076].writable
     assert od[0x60C2][1].max == 100 and od[0x1400][0].default == 2 and od[0x1800][0].default == 3
+    # 0x6071/0x6077 per-mille; 0x6077 also names the torque quantity (mNm x 0.001), as in maxon's files:
+    # the value's own unit is the one that counts
+    assert (od[0x6071].unit, od[0x6071].factor) == (od[0x6077].unit, od[0x6077].factor) == ("%", 0.1)
+    assert 0x10F3 not in od  # flagged "not available on CAN" in the XDD (EtherCAT only)
+    assert sorted(od[0x1800][2].value_descriptions) == [1, 253, 255]  # the XDD's enum values
+    assert sorted(od[0x1400][2].value_descriptions) == [1, 255]
+
+
+def test_xdd_conditional_defaults_are_not_the_values_own(tmp_path):
+    """maxon's IDX56 XDD (fw 0x0160) gives 0x6060 two defaults: CSV under a condition (a servo
+    controller configuration), then profile position; the unconditional one is the object's."""
+    xdd = tmp_path / "idx56.xdd"
+    xdd.write_text(
+        '<ProfileContainer><Profile><ProfileBody type="ProfileBody_Device_Maxon"><ApplicationProcess>'
+        '<dataTypeList><enum uniqueID="EModes"><dataType><type>INTEGER8</type></dataType>'
+        '<enumEntry uniqueID="PP"><value>1</value></enumEntry><enumEntry uniqueID="CSV"><value>9</value>'
+        '</enumEntry></enum></dataTypeList><templateList><flags uniqueID="RW"><Access>rw</Access></flags>'
+        '</templateList><parameterList><parameter uniqueID="M"><index>0x6060</index><subIndex>0x00</subIndex>'
+        '<dataTypeIDRef uniqueIDRef="EModes" /><flagsIDRef uniqueIDRef="RW" />'
+        '<defaultValue><enumEntryIDRef uniqueIDRef="CSV" /><conditionalSupportIDRef uniqueIDRef="C" />'
+        '</defaultValue><defaultValue><enumEntryIDRef uniqueIDRef="PP" /></defaultValue></parameter>'
+        '</parameterList></ApplicationProcess></ProfileBody></Profile></ProfileContainer>')
+    od = import_xdd(xdd)
+    assert od[0x6060].default == 1 and od[0x6060].data_type == canopen.objectdictionary.INTEGER8
 
 
 # ---------------------------------------------------------------- the emulated drive enforces CiA 301
@@ -262,7 +286,12 @@ def test_emcy_fault_and_reset_as_the_standard_says(drives, channel):
         failed = p.recovery()
         assert failed.state == RECOVERY_FAILED and "joint2 (node 2) still reports a fault" in failed.message
         assert s[SENS_FAULT] == FAULT_DRIVE and np.all(drives.current_setpoint == 0.0)
-        # the cause is gone: the next reset recovers (0 -> 0x80 edge, shutdown, switch on, enable)
+        faulted = drives.axes[1]
+        # CiA 402: fault reset is the rising edge of controlword bit 7 (0x00 -> 0x80, repeated); with the
+        # cause present the drive stays in FAULT, keeps 0x603F and sends no second EMCY
+        assert set(faulted.commands) == {0x00, 0x80} and faulted.state == "FAULT"
+        assert faulted.error_code == 0x2310 and faulted.emcy_sent == [0x2310]  # 0x603F, live
+        # the cause is gone: the next reset recovers (0x80 edge, shutdown, switch on, enable)
         drives.clear_fault(1)
         p.request_recovery()
         while p.recovery().state == RECOVERY_RUNNING:
@@ -271,13 +300,18 @@ def test_emcy_fault_and_reset_as_the_standard_says(drives, channel):
         run(p, [0.2, 0.1], 2, s)
         assert s[SENS_FAULT] == FAULT_NONE and s[SENS_FRESH] == 1.0
         assert [a.state for a in drives.axes] == ["OPERATION ENABLED"] * 2 and drives.axes[1].target != 0
+        assert list(faulted.commands)[-4:] == [0x80, 0x06, 0x07, 0x0F]  # transitions 15, 2, 3, 4
+        # the error code cleared, and the drive said so: an EMCY "error reset" (0x0000, CiA 301)
+        assert faulted.error_code == 0
+        assert [(k, e.code) for k, e in p.emcy_log] == [(1, 0x2310), (1, 0x0000)]
 
 
 def test_close_leaves_no_drive_faulting_and_reopens(drives, channel):
     with plant_on(drives, channel, drive_consumer_ms=300) as p:
         run(p, [0.2, 0.1], 50)
         assert [a.consumer for a in drives.axes] == [(0x7F, 0.3)] * 2  # the master armed them
-    time.sleep(0.5)  # the drives run on (their thread) with our heartbeat gone
+    time.sleep(0.5)  # the drives run on (their thread) with our heartbeat gone: > the 300 ms consumer time
+    assert drives.serving  # the drives' own thread supervises: a consumer left armed would have faulted
     for axis in drives.axes:
         assert axis.emcy_sent == [] and axis.consumer is None
         assert axis.state == "SWITCH ON DISABLED" and axis.nmt == 0x7F  # pre-operational

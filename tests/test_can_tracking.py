@@ -19,6 +19,10 @@ from rt_core.tasks import build_task
 from rt_core.trajectory import REF_Q1, REF_Q2
 
 TASK = {"move_time": 1.5, "dwell": 0.5}
+# Heartbeats tolerant of a loaded test machine (a 150 ms stall would fault the default ones): these
+# tests compare tracking, not supervision timing.
+RELAXED = dict(master_heartbeat_ms=100, drive_heartbeat_ms=100, heartbeat_timeout_ms=1000,
+               drive_consumer_ms=1000, recovery_timeout_s=0.5)
 PAPER_JOINT_ERROR = np.radians(0.4)
 RPC = DEFAULT_PARAMS.joint1.rad_per_count  # one hall count at the joint (1.31 mrad)
 
@@ -59,7 +63,8 @@ def closed_loop(plant, q0, ref, delayed):
 def test_simple_task_over_can_matches_the_in_process_plant(request):
     q0, ref = simple_task()
     target = ref[:, [REF_Q1, REF_Q2]]
-    can_plant = open_plant("can", virtual_drive=True, channel=request.node.name, q0=tuple(q0))
+    config = default_can_config().with_changes(channel=request.node.name, **RELAXED)
+    can_plant = open_plant("can", virtual_drive=True, config=config, q0=tuple(q0))
     can_q = closed_loop(can_plant, q0, ref, delayed=False)
     free = {"q0": tuple(q0)}  # brakes clamped at the start, released by the loop's command, as on CAN
     delayed_q = closed_loop(open_plant("virtual", **free), q0, ref, delayed=True)
@@ -88,9 +93,7 @@ def test_simple_task_on_zb12a8_amplifiers_matches_the_in_process_plant(request):
 
     q0, ref = simple_task()
     target = ref[:, [REF_Q1, REF_Q2]]
-    config = default_can_config(cls=Zb12Config).with_changes(
-        channel=request.node.name, master_heartbeat_ms=100, drive_heartbeat_ms=100, heartbeat_timeout_ms=1000,
-        drive_consumer_ms=1000, recovery_timeout_s=0.5)
+    config = default_can_config(cls=Zb12Config).with_changes(channel=request.node.name, **RELAXED)
     zb12_q = closed_loop(open_plant("can-zb12", virtual_drive=True, config=config, q0=tuple(q0)), q0, ref,
                          delayed=False)
     delayed_q = closed_loop(open_plant("virtual", q0=tuple(q0)), q0, ref, delayed=True)

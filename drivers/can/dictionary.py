@@ -11,7 +11,11 @@ same `canopen.objectdictionary.ObjectDictionary`. Two XDD dialects are read:
   `subIndex`, `dataType/type` or a `dataTypeIDRef` into `dataTypeList` (enums and bit structs),
   `flagsIDRef` into `templateList/flags` (`Access` ro/rw/wo, its `WriteRestrictions="PreOP"`,
   `PdoMapping` T/r), `defaultValue`, `allowedValues` (a numeric range or a list of enum entries)
-  and a `unit` (label + multiplier, or a `unitPhysicalQuantityIDRef` into `unitsList`).
+  and a `unit` (label + multiplier, or a `unitPhysicalQuantityIDRef` into `unitsList`; where a
+  parameter has both, as 0x6077 has in maxon's files, its own `unit` is the value's). maxon's files
+  describe CAN and EtherCAT devices at once: a parameter whose flags say `Fieldbus... type="CAN"
+  restrictions="NotAvailable"` is left out, as the device has no such object on CAN; a default or
+  allowed values that hold only under a `conditionalSupport` are not the value's own and are skipped.
 
 Beyond canopen's fields every variable gets `pdo_direction` ("tx", "rx", "both" or "") and
 `write_restriction` ("PreOP" or None), and a list of allowed values in `value_descriptions`.
@@ -78,6 +82,13 @@ def variables(od: ObjectDictionary) -> list[ODVariable]:
     return out
 
 
+def absent_why(od: ObjectDictionary, index: int, sub: int, source: str) -> str:
+    """How to say that `source` gives the device no object index:sub on CAN."""
+    if (index, sub) in getattr(od, "not_on_can", ()):
+        return f"{source} has it for EtherCAT only (not available on CAN)"
+    return f"not in {source}"
+
+
 def find(od: ObjectDictionary, index: int, sub: int) -> ODVariable | None:
     """The variable index:sub, or None if the dictionary has no such object or sub-index."""
     obj = od.get(index)
@@ -129,6 +140,7 @@ def import_xdd(source: str | Path) -> ObjectDictionary:
         raise DictionaryError(f"{source}: not a readable XDD file ({exc})") from None
     _strip_namespaces(root)
     od = ObjectDictionary()
+    od.not_on_can = set()  # (index, sub) the file has for other fieldbuses only (maxon: EtherCAT)
     objects = list(root.iter("CANopenObject"))
     if objects:
         _read_cia311(objects, od)
@@ -174,6 +186,7 @@ class _Flags:
     access: str
     pdo: str
     restriction: str | None
+    on_can: bool = True  # False: `Fieldbus... type="CAN" restrictions="NotAvailable"` (EtherCAT only)
 
 
 class _MaxonReader:
@@ -184,10 +197,12 @@ class _MaxonReader:
         for f in root.iter("flags"):
             access = f.find("Access")
             pdo = (f.findtext("PdoMapping") or "").strip()
+            not_on_can = any(_local(c.tag).startswith("Fieldbus") and c.get("type") == "CAN"
+                             and c.get("restrictions") == "NotAvailable" for c in f)
             self.flags[f.get("uniqueID", "")] = _Flags(
                 (access.text or "rw").strip().lower() if access is not None else "rw",
                 {"T": "tx", "t": "tx", "R": "rx", "r": "rx"}.get(pdo, ""),
-                access.get("WriteRestrictions") if access is not None else None)
+                access.get("WriteRestrictions") if access is not None else None, not not_on_can)
         self.enums: dict[str, tuple[int, int]] = {}  # enum -> (base type code, bits in a struct)
         self.entries: dict[str, int] = {}  # enum entry -> value
         for e in root.iter("enum"):
@@ -245,6 +260,9 @@ class _MaxonReader:
             sub = _int(p.findtext("subIndex"))
             if index is None:
                 continue
+            if not self._flags(p).on_can:
+                od.not_on_can.add((index, sub or 0))
+                continue
             var = self._variable(p, index, sub or 0)
             if sub is None or (index not in structured and sub == 0):
                 od.add_object(var)
@@ -254,16 +272,20 @@ class _MaxonReader:
                     od.add_object(records[index])
                 records[index].add_member(var)
 
+    def _flags(self, p: ET.Element) -> _Flags:
+        ref = p.find("flagsIDRef")
+        return self.flags.get(ref.get("uniqueIDRef", "") if ref is not None else "", _Flags("rw", "", None))
+
     def _variable(self, p: ET.Element, index: int, sub: int) -> ODVariable:
         var = ODVariable((p.findtext("label") or p.get("uniqueID", "")).strip(), index, sub)
         var.data_type = self._type(p)
-        ref = p.find("flagsIDRef")
-        flags = self.flags.get(ref.get("uniqueIDRef", "") if ref is not None else "", _Flags("rw", "", None))
+        flags = self._flags(p)
         var.access_type = flags.access
         var.pdo_direction = flags.pdo
         var.pdo_mappable = bool(flags.pdo)
         var.write_restriction = flags.restriction
-        default = p.find("defaultValue")
+        default = next((d for d in p.findall("defaultValue") if d.find("conditionalSupportIDRef") is None),
+                       None)
         if default is not None:
             entry = default.find("enumEntryIDRef")
             var.default = (self.entries.get(entry.get("uniqueIDRef", "")) if entry is not None

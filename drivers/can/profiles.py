@@ -26,7 +26,15 @@ from canopen.objectdictionary import datatypes as dt
 
 from drivers.can import cia402 as c4
 from drivers.can.config import CanConfig, JointConfig
-from drivers.can.dictionary import TYPE_NAMES, describe, find, load_dictionary, unit_matches, value_problem
+from drivers.can.dictionary import (
+    TYPE_NAMES,
+    absent_why,
+    describe,
+    find,
+    load_dictionary,
+    unit_matches,
+    value_problem,
+)
 
 PROFILES: dict[str, tuple[str, str]] = {
     "maxon-epos4": ("drivers.can.epos4", "EPOS4"),
@@ -179,8 +187,8 @@ class DeviceProfile:
             var = find(od, use.index, use.sub)
             head = f"{who} {use.where} {use.name}"
             if var is None:
-                problems.append(f"{head}: not in {source}, but the {self.name} profile "
-                                f"{'reads' if use.access == 'r' else 'writes'} it")
+                problems.append(f"{head}: {absent_why(od, use.index, use.sub, source)}, but the {self.name} "
+                                f"profile {'reads' if use.access == 'r' else 'writes'} it")
                 continue
             says = f"{source} says {describe(var)}"
             same = var.data_type == use.data_type or not use.pdo and _same_width(var.data_type, use.data_type)
@@ -204,7 +212,7 @@ class DeviceProfile:
         for w in writes:
             var = find(od, w.index, w.sub)
             if var is None:
-                problems.append(f"{who} {w.where} ({w.what}): not in {source}")
+                problems.append(f"{who} {w.where} ({w.what}): {absent_why(od, w.index, w.sub, source)}")
             elif not var.writable:
                 problems.append(f"{who} {w.where} ({w.what}): {source} says {describe(var)}")
             else:

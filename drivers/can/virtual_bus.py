@@ -423,6 +423,11 @@ class BusDevices:
             self._thread = threading.Thread(target=self._serve, name="itbot-virtual-drives", daemon=True)
             self._thread.start()
 
+    @property
+    def serving(self) -> bool:
+        """True while the devices serve from their own thread (between `start_thread` and `stop_thread`)."""
+        return self._thread is not None and self._thread.is_alive()
+
     def stop_thread(self) -> None:
         if self._thread is not None:
             self._stop.set()
