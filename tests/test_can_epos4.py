@@ -269,6 +269,18 @@ def test_torque_limit_goes_to_the_output_current_limit(drives, channel):
         assert abs(drives.current_setpoint[0]) <= 0.193
 
 
+def test_a_planned_value_the_dictionary_refuses_is_caught_before_any_write(drives, channel):
+    """40 N m at joint 1 needs 15.5 A, beyond the Module 50/5's 0..15000 mA output current limit
+    (XDD): one line naming the object and the range, and the drives as they were powered up."""
+    refused = (r"joint1 \(node 1\) 0x3001:02 \(output current limit 15485 mA = 40 N m at the joint\): "
+               r"value 15485 \(0x3C7D\) outside the allowed range 0\.\.15000 \(0x3A98\)")
+    with pytest.raises(PlantError, match=refused):
+        plant_on(drives, channel, joint1={"max_torque_nm": 40.0}).open()
+    for axis, peak_ma in zip(drives.axes, (12000, 4970), strict=True):
+        assert axis.nmt == 0x7F and not axis.commands and axis.mode == 1 and axis.stored(0x1017, 0) == 0
+        assert axis.stored(0x3001, 2) == peak_ma  # as commissioned (the motors' peak currents)
+
+
 # ---------------------------------------------------------------- faults, reset, close and re-open
 
 

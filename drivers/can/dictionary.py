@@ -347,10 +347,16 @@ def unit_matches(var: ODVariable, label: str, factor: float) -> bool:
 def value_problem(var: ODVariable, value: int) -> str:
     """Why `value` may not be written to `var` according to the file ("" if it may)."""
     if var.min is not None and value < var.min or var.max is not None and value > var.max:
-        lo = "" if var.min is None else f"{var.min:#x}" if var.min > 255 else str(var.min)
-        hi = "" if var.max is None else f"{var.max:#x}" if var.max > 255 else str(var.max)
-        return f"value {value:#x} outside the allowed range {lo}..{hi}"
+        lo = "" if var.min is None else _number(var.min)
+        hi = "" if var.max is None else _number(var.max)
+        return f"value {_number(value)} outside the allowed range {lo}..{hi}"
     if var.value_descriptions and value not in var.value_descriptions:
         allowed = ", ".join(str(v) for v in sorted(var.value_descriptions))
         return f"value {value} not among the allowed values {allowed}"
     return ""
+
+
+def _number(value: int) -> str:
+    """A value for an error line: decimal (currents, times), with the hex beside it where that is
+    how such values are written (COB-IDs, mapping entries)."""
+    return str(value) if -256 < value < 256 else f"{value} (0x{value & 0xFFFFFFFF:X})"

@@ -40,6 +40,7 @@ OD_SI_UNIT_VELOCITY = 0x60A9  # UNSIGNED32, default 0x00B44700 = rpm (prefix byt
 MOTOR_NOMINAL_CURRENT, MOTOR_CURRENT_LIMIT, MOTOR_TORQUE_CONSTANT = 1, 2, 5
 TORQUE_CONSTANT_UNIT = 1e-6  # N m/A of one unit of 0x3001:05 (XDD: 0.001 mNm/A)
 CURRENT_UNIT = 1e-3  # A of one unit of 0x3001:01/02 (XDD: mA)
+CURRENT_LIMIT_MAX_MA = 15000  # 0x3001:02 range, Module 50/5 fw 0x0150 (IDX56 fw 0x0160: 0..24000)
 MAPPING_ENTRIES = 12  # 0x1600-0x1603 / 0x1A00-0x1A03 sub 0: 0..12
 OD_DIGITAL_OUTPUT_CONFIG = 0x3151  # sub n: function of digital output n (UNSIGNED8 enum), rw
 DIGITAL_OUTPUT_HOLDING_BRAKE = 24  # XDD enum DOF_HOLDING_BRAKE: the drive's state machine switches it
@@ -81,8 +82,12 @@ class Epos4(DriveProfile):
                     "the fall time has passed (XDD fw 0x0150: 0x3151 function 24 = holding brake, 0x3158 "
                     "UNSIGNED16 ms 0..5000)")
 
-    # What the device accepts, for the built-in table (the vendor's XDD states it too): 0x1005 and 0x60C2:01.
+    # What the device accepts, for the built-in table (the vendor's XDD states it too), so that a value
+    # out of range is refused before the first write: 0x1005, 0x60C2:01, the output current limit (the
+    # Module 50/5's 0..15000 mA, the smallest of the published files: an IDX56 allows 24000, name its
+    # XDD as the joint's dictionary to use that) and the brake times.
     ranges = {(c4.OD_SYNC_COB_ID, 0): (0x80, 0x80), (c4.OD_INTERPOLATION_PERIOD, 1): (0, 100),
+              (OD_MOTOR_DATA, MOTOR_CURRENT_LIMIT): (0, CURRENT_LIMIT_MAX_MA),
               (OD_HOLDING_BRAKE, BRAKE_RISE_TIME): (0, BRAKE_TIME_MAX_MS),
               (OD_HOLDING_BRAKE, BRAKE_FALL_TIME): (0, BRAKE_TIME_MAX_MS)}
 
