@@ -32,6 +32,7 @@ from fpga_sim.drive import (
     M_Q1,
     M_T,
     M_VMEAN1,
+    MEASUREMENT,
     X_BRAKE_CMD,
 )
 from fpga_sim.process import FIDELITIES, INTERACTIONS, MAX_CURRENT_REQUEST, Emulation, emulation_period_k
@@ -293,14 +294,14 @@ class VirtualPlant(Plant):
             V[V_STALE] = 1.0
         elif mode == "drive_fault":
             V[V_DRIVE_FAULT] = 1.0
-        m = self.emulation.meas
+        m = MEASUREMENT.view(self.emulation.meas)
         for k in joints:
             if mode == "freeze":
                 V[V_FREEZE + k] = 1.0
                 if V[V_IDEAL]:
-                    V[V_FROZEN + k] = m[M_Q1 + k] + V[V_OFFSET + k] * self.emulation.rad_per_count[k]
+                    V[V_FROZEN + k] = m.q[k] + V[V_OFFSET + k] * self.emulation.rad_per_count[k]
                 else:
-                    V[V_FROZEN + k] = m[M_COUNT1 + k] + V[V_OFFSET + k]
+                    V[V_FROZEN + k] = m.count[k] + V[V_OFFSET + k]
             elif mode in ("nan", "inf"):
                 V[V_BAD + k] = np.nan if mode == "nan" else np.inf
             elif mode == "jump":

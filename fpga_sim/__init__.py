@@ -2,7 +2,7 @@
 virtual time. Depends on model.params / model.arm only."""
 
 from fpga_sim import drive as _drive
-from fpga_sim.drive import *  # noqa: F403  (layouts D_*, X_*, M_*; pack_drive, new_state, ...)
+from fpga_sim.drive import *  # noqa: F403  (layouts DRV_*, X_*, M_*; pack_drive, new_state, ...)
 from fpga_sim.kernel import ideal_step_period, seed_noise, sense, step_period
 
 __all__ = [*_drive.__all__, "ideal_step_period", "seed_noise", "sense", "step_period"]

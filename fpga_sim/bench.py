@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from fpga_sim.drive import D_NSUB, M_DQ1, M_Q1, M_SIZE, X_NSTEP, new_state, pack_drive
+from fpga_sim.drive import DRV_NSUB, M_DQ1, M_Q1, M_SIZE, X_NSTEP, new_state, pack_drive
 from fpga_sim.kernel import ideal_step_period, step_period
 from model.actuation import pack_actuation, torque_to_current_k
 from model.arm import pack_model
@@ -52,7 +52,7 @@ def measure(periods: int = 200_000, repeats: int = 5) -> dict[str, float]:
     D = pack_drive()
     P = pack_model(include_rotor=True)
     A = pack_actuation()
-    nsub = int(D[D_NSUB])
+    nsub = int(D[DRV_NSUB])
     out = {}
     for name, ideal, push in (("full", False, 0.0), ("full_pushed", False, 5.0),
                               ("ideal", True, 0.0), ("ideal_pushed", True, 5.0)):

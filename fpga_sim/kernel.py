@@ -12,32 +12,32 @@ import math
 import numpy as np
 
 from fpga_sim.drive import (
-    D_AD1,
-    D_AVG1,
-    D_BRAKE_ENG1,
-    D_BRAKE_HOLD1,
-    D_BRAKE_REL1,
-    D_BRAKE_SLIP1,
-    D_BV1,
-    D_CLOCK,
-    D_DIR1,
-    D_DT,
-    D_ETA1,
-    D_FC1,
-    D_I2T1,
-    D_ICONT1,
-    D_INVR1,
-    D_IPEAK1,
-    D_KE1,
-    D_KI1,
-    D_KP1,
-    D_KT1,
-    D_N1,
-    D_NOISE,
-    D_NSUB,
-    D_RES1,
-    D_VBUS,
-    D_VEPS,
+    DRV_AD1,
+    DRV_AVG1,
+    DRV_BRAKE_ENG1,
+    DRV_BRAKE_HOLD1,
+    DRV_BRAKE_REL1,
+    DRV_BRAKE_SLIP1,
+    DRV_BV1,
+    DRV_CLOCK,
+    DRV_DIR1,
+    DRV_DT,
+    DRV_ETA1,
+    DRV_FC1,
+    DRV_I2T1,
+    DRV_ICONT1,
+    DRV_INVR1,
+    DRV_IPEAK1,
+    DRV_KE1,
+    DRV_KI1,
+    DRV_KP1,
+    DRV_KT1,
+    DRV_N1,
+    DRV_NOISE,
+    DRV_NSUB,
+    DRV_RES1,
+    DRV_VBUS,
+    DRV_VEPS,
     M_BRAKE1,
     M_COUNT1,
     M_DQ1,
@@ -96,12 +96,12 @@ def _amplifier_k(D: np.ndarray, X: np.ndarray, k: int, i_ref: float, i_noise: fl
     Returns (mean motor current over the substep, applied voltage, setpoint clamped, voltage
     saturated). The mean, not the end value, is what makes the torque impulse exact under ZOH.
     """
-    icont = D[D_ICONT1 + k]
+    icont = D[DRV_ICONT1 + k]
     # I^2 t fold-back: the peak is allowed while the heating integral is below its budget; at the
     # continuous limit the integral stands still, so a folded drive stays folded under a persisting
     # demand and is released as soon as the demand drops below continuous (no chatter either way).
     used = X[X_I2T1 + k]
-    lim = icont if used >= D[D_I2T1 + k] else D[D_IPEAK1 + k]
+    lim = icont if used >= D[DRV_I2T1 + k] else D[DRV_IPEAK1 + k]
     i_sp = min(max(i_ref, -lim), lim)
     X[X_I2T1 + k] = max(used + (i_sp * i_sp - icont * icont) * h, 0.0)
     i = X[X_I1 + k]
@@ -114,9 +114,9 @@ def _amplifier_k(D: np.ndarray, X: np.ndarray, k: int, i_ref: float, i_noise: fl
     v = min(max(u, -vbus), vbus)
     X[X_S1 + k] = min(max(s + kih * e + kbc * (v - u), -vbus), vbus)
     # L di/dt = v - R i - ke omega, exact for v and omega held over the substep.
-    i_inf = (v - back_emf) * D[D_INVR1 + k]
-    X[X_I1 + k] = i_inf + (i - i_inf) * D[D_AD1 + k]
-    return i_inf + (i - i_inf) * D[D_AVG1 + k], v, i_sp != i_ref, u != v
+    i_inf = (v - back_emf) * D[DRV_INVR1 + k]
+    X[X_I1 + k] = i_inf + (i - i_inf) * D[DRV_AD1 + k]
+    return i_inf + (i - i_inf) * D[DRV_AVG1 + k], v, i_sp != i_ref, u != v
 
 
 @njit
@@ -129,7 +129,7 @@ def _count_edges_k(D: np.ndarray, X: np.ndarray, k: int, u0: float, u1: float, t
     new = math.floor(u1)
     up = new > old
     d = 1.0 if up else -1.0
-    clock = D[D_CLOCK]
+    clock = D[DRV_CLOCK]
     for i in range(int(abs(new - old))):
         boundary = old + 1.0 + i if up else old - i
         if X[X_MISS1 + k] > 0.0:
@@ -150,17 +150,17 @@ def sense(D: np.ndarray, X: np.ndarray, meas: np.ndarray) -> None:
     Gives the RT side a valid first sample before the first period."""
     if meas.shape[0] != M_SIZE:
         raise ValueError("meas must be (M_SIZE,)")
-    noise = D[D_NOISE]
-    t = X[X_NSTEP] * D[D_DT]
+    noise = D[DRV_NOISE]
+    t = X[X_NSTEP] * D[DRV_DT]
     for k in range(2):
         if X[X_HOLD1 + k] == 0.0:
             meas[M_COUNT1 + k] = X[X_BIN1 + k] + X[X_OFFSET1 + k]
             fresh = X[X_EDGE_NEW1 + k] != 0.0  # counted in the period that ends now
             meas[M_EDGE_AGE1 + k] = t - X[X_EDGE_T1 + k] if fresh else math.nan
-            meas[M_EDGE_Q1 + k] = D[D_DIR1 + k] * X[X_EDGE_B1 + k] * D[D_RES1 + k] if fresh else math.nan
+            meas[M_EDGE_Q1 + k] = D[DRV_DIR1 + k] * X[X_EDGE_B1 + k] * D[DRV_RES1 + k] if fresh else math.nan
         i = X[X_I1 + k]
         meas[M_I1 + k] = i + noise * np.random.standard_normal() if noise > 0.0 else i
-        meas[M_FOLD1 + k] = X[X_I2T1 + k] >= D[D_I2T1 + k]
+        meas[M_FOLD1 + k] = X[X_I2T1 + k] >= D[DRV_I2T1 + k]
         meas[M_V1 + k] = 0.0
         meas[M_VMEAN1 + k] = 0.0
         meas[M_IMEAN1 + k] = 0.0
@@ -190,17 +190,17 @@ def _brake_timing_k(D: np.ndarray, X: np.ndarray, h: float) -> bool:
     """Advance the brakes' switching by one substep; returns whether any brake clamps now.
 
     One command for both joints (X_BRAKE_CMD, latched per period): each joint's brake opens
-    `D_BRAKE_REL` after the release was commanded and clamps `D_BRAKE_ENG` after the engage was; a
+    `DRV_BRAKE_REL` after the release was commanded and clamps `DRV_BRAKE_ENG` after the engage was; a
     command withdrawn before its delay ran out changes nothing (the armature never moved)."""
     X[X_BRAKE_TIMER] += h
     release = X[X_BRAKE_CMD] > 0.5
     t = X[X_BRAKE_TIMER]
     for k in range(2):
-        if D[D_BRAKE_HOLD1 + k] <= 0.0:  # no brake fitted on this joint
+        if D[DRV_BRAKE_HOLD1 + k] <= 0.0:  # no brake fitted on this joint
             X[X_BRAKE1 + k] = 0.0
-        elif release and X[X_BRAKE1 + k] != 0.0 and t >= D[D_BRAKE_REL1 + k]:
+        elif release and X[X_BRAKE1 + k] != 0.0 and t >= D[DRV_BRAKE_REL1 + k]:
             X[X_BRAKE1 + k] = 0.0
-        elif not release and X[X_BRAKE1 + k] == 0.0 and t >= D[D_BRAKE_ENG1 + k]:
+        elif not release and X[X_BRAKE1 + k] == 0.0 and t >= D[DRV_BRAKE_ENG1 + k]:
             X[X_BRAKE1 + k] = 1.0
     return X[X_BRAKE1] != 0.0 or X[X_BRAKE1 + 1] != 0.0
 
@@ -221,8 +221,8 @@ def _brake_k(D: np.ndarray, P: np.ndarray, X: np.ndarray, c2: float, dq1: float,
     m11, m12, m22 = mass_sc_k(P, c2)
     inv = 1.0 / (m11 * m22 - m12 * m12)
     i11, i12, i22 = m22 * inv, -m12 * inv, m11 * inv
-    t1 = -math.copysign(D[D_BRAKE_SLIP1], v1) if e1 and dq1 != 0.0 else 0.0
-    t2 = -math.copysign(D[D_BRAKE_SLIP1 + 1], v2) if e2 and dq2 != 0.0 else 0.0
+    t1 = -math.copysign(D[DRV_BRAKE_SLIP1], v1) if e1 and dq1 != 0.0 else 0.0
+    t2 = -math.copysign(D[DRV_BRAKE_SLIP1 + 1], v2) if e2 and dq2 != 0.0 else 0.0
     stick1 = e1 and (dq1 == 0.0 or (v1 + h * (i11 * t1 + i12 * t2)) * v1 <= 0.0)
     stick2 = e2 and (dq2 == 0.0 or (v2 + h * (i12 * t1 + i22 * t2)) * v2 <= 0.0)
     for _ in range(2):  # at most one joint goes from stick to slip per pass
@@ -233,16 +233,16 @@ def _brake_k(D: np.ndarray, P: np.ndarray, X: np.ndarray, c2: float, dq1: float,
             t1 = -(v1 / h + i12 * t2) / i11
         elif stick2:
             t2 = -(v2 / h + i12 * t1) / i22
-        over1 = abs(t1) / D[D_BRAKE_HOLD1] if stick1 else 0.0
-        over2 = abs(t2) / D[D_BRAKE_HOLD1 + 1] if stick2 else 0.0
+        over1 = abs(t1) / D[DRV_BRAKE_HOLD1] if stick1 else 0.0
+        over2 = abs(t2) / D[DRV_BRAKE_HOLD1 + 1] if stick2 else 0.0
         if over1 <= 1.0 and over2 <= 1.0:
             break
         if over1 >= over2:
             stick1 = False
-            t1 = math.copysign(D[D_BRAKE_SLIP1], t1)
+            t1 = math.copysign(D[DRV_BRAKE_SLIP1], t1)
         else:
             stick2 = False
-            t2 = math.copysign(D[D_BRAKE_SLIP1 + 1], t2)
+            t2 = math.copysign(D[DRV_BRAKE_SLIP1 + 1], t2)
     v1 += h * (i11 * t1 + i12 * t2)
     v2 += h * (i12 * t1 + i22 * t2)
     return (0.0 if stick1 else v1), (0.0 if stick2 else v2)
@@ -264,39 +264,39 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     """Advance the full emulation one RT period: per substep current loop, electrics, gearbox,
     friction and rigid body (semi-implicit Euler); then `sense` plus the period's voltages (last and
     mean), mean currents, saturation flags and handle force."""
-    nsub = int(D[D_NSUB])
+    nsub = int(D[DRV_NSUB])
     if tau_dist.shape[0] != nsub or tau_dist.shape[1] != 2 or meas.shape[0] != M_SIZE:
         raise ValueError("tau_dist must be (substeps, 2) and meas (M_SIZE,)")
-    h = D[D_DT]
-    vbus = D[D_VBUS]
-    noise = D[D_NOISE]
-    veps2 = D[D_VEPS] * D[D_VEPS]
+    h = D[DRV_DT]
+    vbus = D[DRV_VBUS]
+    noise = D[DRV_NOISE]
+    veps2 = D[DRV_VEPS] * D[DRV_VEPS]
     fx = f_ext[0]
     fy = f_ext[1]
     pushed = fx != 0.0 or fy != 0.0
     ir1 = i_ref[0]
     ir2 = i_ref[1]
     # Per-joint constants folded once per period.
-    kp1 = D[D_KP1]
-    kp2 = D[D_KP1 + 1]
-    kih1 = D[D_KI1] * h
-    kih2 = D[D_KI1 + 1] * h
+    kp1 = D[DRV_KP1]
+    kp2 = D[DRV_KP1 + 1]
+    kih1 = D[DRV_KI1] * h
+    kih2 = D[DRV_KI1 + 1] * h
     kbc1 = kih1 / kp1
     kbc2 = kih2 / kp2
-    emf1 = D[D_KE1] * D[D_N1] * D[D_DIR1]  # back-EMF volts per joint rad/s
-    emf2 = D[D_KE1 + 1] * D[D_N1 + 1] * D[D_DIR1 + 1]
-    tpa1 = D[D_DIR1] * D[D_ETA1] * D[D_N1] * D[D_KT1]  # joint N m per motor ampere
-    tpa2 = D[D_DIR1 + 1] * D[D_ETA1 + 1] * D[D_N1 + 1] * D[D_KT1 + 1]
-    bv1 = D[D_BV1]
-    bv2 = D[D_BV1 + 1]
-    fc1 = D[D_FC1]
-    fc2 = D[D_FC1 + 1]
+    emf1 = D[DRV_KE1] * D[DRV_N1] * D[DRV_DIR1]  # back-EMF volts per joint rad/s
+    emf2 = D[DRV_KE1 + 1] * D[DRV_N1 + 1] * D[DRV_DIR1 + 1]
+    tpa1 = D[DRV_DIR1] * D[DRV_ETA1] * D[DRV_N1] * D[DRV_KT1]  # joint N m per motor ampere
+    tpa2 = D[DRV_DIR1 + 1] * D[DRV_ETA1 + 1] * D[DRV_N1 + 1] * D[DRV_KT1 + 1]
+    bv1 = D[DRV_BV1]
+    bv2 = D[DRV_BV1 + 1]
+    fc1 = D[DRV_FC1]
+    fc2 = D[DRV_FC1 + 1]
     q1 = X[X_Q1]
     q2 = X[X_Q2]
     dq1 = X[X_DQ1]
     dq2 = X[X_DQ2]
     # hall counting: the motor angles in counts, and the bins they were in (edges change them)
-    dir1, res1, dir2, res2 = D[D_DIR1], D[D_RES1], D[D_DIR1 + 1], D[D_RES1 + 1]
+    dir1, res1, dir2, res2 = D[DRV_DIR1], D[DRV_RES1], D[DRV_DIR1 + 1], D[DRV_RES1 + 1]
     u1 = dir1 * q1 / res1
     u2 = dir2 * q2 / res2
     bin1 = X[X_BIN1]
@@ -453,8 +453,8 @@ def ideal_braked_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, tau: np.nda
     fixed where it is, as a spring brake holds it with the drives off); the brakes switch with the
     same command register and delays as the full emulation's (`_brake_timing_k`), and `meas`
     reports them in M_BRAKE*."""
-    nsub = int(D[D_NSUB])
-    h = D[D_DT]
+    nsub = int(D[DRV_NSUB])
+    h = D[DRV_DT]
     if X[X_BRAKE_CMD] != X[X_BRAKE_LATCH]:
         X[X_BRAKE_LATCH] = X[X_BRAKE_CMD]
         X[X_BRAKE_TIMER] = 0.0

@@ -33,8 +33,8 @@ from typing import Any
 import numpy as np
 
 from fpga_sim.drive import (
-    D_DIR1,
-    D_RES1,
+    DRV_DIR1,
+    DRV_RES1,
     M_BRAKE1,
     M_COUNT1,
     M_DQ1,
@@ -134,8 +134,8 @@ class Emulation:
         self.f_ext = np.zeros(2)
         self.hand_force = np.zeros(2)  # a simulated hand's push on the handle (N, base frame), added
         # signed angle per count: the plants read a count as model.actuation.hall_angle_k(count, this)
-        self.rad_per_count = np.array([self.D[D_DIR1] * self.D[D_RES1],
-                                       self.D[D_DIR1 + 1] * self.D[D_RES1 + 1]])
+        self.rad_per_count = np.array([self.D[DRV_DIR1] * self.D[DRV_RES1],
+                                       self.D[DRV_DIR1 + 1] * self.D[DRV_RES1 + 1]])
         self.step()  # load or compile the kernel now, not in the first RT cycle
         seed_noise(seed)
         self.reset(q0, dq0)

@@ -57,6 +57,7 @@ from rt_core.safety import (
 from rt_core.telemetry import T_MODE, T_TAUP1
 from rt_core.therapy import TW_SIZE, TherapyConfig, therapy_status
 from rt_core.trajectory import approach
+from wire.layout import Field, Layout
 from wire.state import MODE_ENABLED, MODE_NAMES
 
 FIDELITIES = ("ideal", "full")
@@ -68,26 +69,47 @@ HOLD_BEFORE_START = 1.0  # s the session holds after enable before it starts the
 # presses start after the enable finds it
 
 # Columns of the per-cycle log (one row per RT cycle of the task, values the cycle saw or computed).
-L_T = 0  # time since the task's first cycle (s)
-L_Q = 1  # 2: true joint angles at the cycle's sample (rad)
-L_QREF = 3  # 2: the cycle's reference (rad): the task's, or a smooth stop's after a fault
-L_QHAT = 5  # 2: filter estimate (rad)
-L_DQHAT = 7  # 2: filter velocity estimate (rad/s)
-L_DHAT = 9  # 2: estimated disturbance acceleration (rad/s^2)
-L_TAU = 11  # 2: joint torque sent to the plant, saturated (N m); zero with the torque off
-L_IMEAS = 13  # 2: measured motor currents (A); zero in ideal fidelity
-L_F = 15  # 2: human force on the handle over the period that ended at the sample (N)
-L_XY = 17  # 2: end-effector position (m)
-L_XYREF = 19  # 2: end-effector reference (m)
-L_SAT = 21  # 2: torque saturated in this cycle (0/1)
-L_DQREF = 23  # 2: reference velocity (rad/s)
-L_COUNT = 25  # 2: hall counts as read (whole numbers); NaN in ideal fidelity
-L_TAUH = 27  # 2: estimated patient torque per joint (N m), rt_core.effort
-L_FHAT = 29  # 2: estimated handle force (N), base frame
-L_FHAT_SD = 31  # 2: its 1-sigma from the filter covariance (N)
-L_MODE = 33  # the daemon mode after the cycle (wire.protocol MODE_*)
-L_FAULT = 34  # the latched fault code after the cycle (rt_core.safety F_*), 0 = none
-L_SIZE = 35
+LOG_COLUMNS = Layout("simulation log", (
+    Field("t", 1, "s", "time since the task's first cycle"),
+    Field("q", 2, "rad", "true joint angles at the cycle's sample"),
+    Field("qref", 2, "rad", "the cycle's reference: the task's, or a smooth stop's after a fault"),
+    Field("qhat", 2, "rad", "filter estimate"),
+    Field("dqhat", 2, "rad/s", "filter velocity estimate"),
+    Field("dhat", 2, "rad/s^2", "estimated disturbance acceleration"),
+    Field("tau", 2, "N m", "joint torque sent to the plant, saturated; zero with the torque off"),
+    Field("imeas", 2, "A", "measured motor currents; zero in ideal fidelity"),
+    Field("f", 2, "N", "human force on the handle over the period that ended at the sample"),
+    Field("xy", 2, "m", "end-effector position"),
+    Field("xyref", 2, "m", "end-effector reference"),
+    Field("sat", 2, "-", "torque saturated in this cycle (0/1)"),
+    Field("dqref", 2, "rad/s", "reference velocity"),
+    Field("count", 2, "counts", "hall counts as read (whole numbers); NaN in ideal fidelity"),
+    Field("tauh", 2, "N m", "estimated patient torque per joint, rt_core.effort"),
+    Field("fhat", 2, "N", "estimated handle force, base frame"),
+    Field("fhat_sd", 2, "N", "its 1-sigma from the filter covariance"),
+    Field("mode", 1, "-", "the daemon mode after the cycle (wire.protocol MODE_*)"),
+    Field("fault", 1, "-", "the latched fault code after the cycle (rt_core.safety F_*), 0 = none"),
+))
+LOG_T = LOG_COLUMNS.offset("t")
+LOG_Q = LOG_COLUMNS.offset("q")
+LOG_QREF = LOG_COLUMNS.offset("qref")
+LOG_QHAT = LOG_COLUMNS.offset("qhat")
+LOG_DQHAT = LOG_COLUMNS.offset("dqhat")
+LOG_DHAT = LOG_COLUMNS.offset("dhat")
+LOG_TAU = LOG_COLUMNS.offset("tau")
+LOG_IMEAS = LOG_COLUMNS.offset("imeas")
+LOG_F = LOG_COLUMNS.offset("f")
+LOG_XY = LOG_COLUMNS.offset("xy")
+LOG_XYREF = LOG_COLUMNS.offset("xyref")
+LOG_SAT = LOG_COLUMNS.offset("sat")
+LOG_DQREF = LOG_COLUMNS.offset("dqref")
+LOG_COUNT = LOG_COLUMNS.offset("count")
+LOG_TAUH = LOG_COLUMNS.offset("tauh")
+LOG_FHAT = LOG_COLUMNS.offset("fhat")
+LOG_FHAT_SD = LOG_COLUMNS.offset("fhat_sd")
+LOG_MODE = LOG_COLUMNS.offset("mode")
+LOG_FAULT = LOG_COLUMNS.offset("fault")
+LOG_SIZE = LOG_COLUMNS.size
 
 RIPPLE_CUTOFF = 5.0  # Hz: torque ripple is the peak-to-peak of the torque's content above this
 REST_MIN = 0.5  # s: the shortest stretch of reference at rest the ripple is measured over
@@ -114,7 +136,7 @@ class SimResult:
     log: np.ndarray
     rtf: float
     notes: list[str] = field(default_factory=list)
-    has_patient: bool = False  # a patient model pushed the handle (L_F is its true force)
+    has_patient: bool = False  # a patient model pushed the handle (LOG_F is its true force)
     faults: list[tuple[float, str, int]] = field(default_factory=list)
     lead_in: float = 0.0  # s of the session before the task's first cycle (settle, enable, approach)
     therapy: dict = field(default_factory=dict)  # the therapy mode at the end (therapy_status)
@@ -123,7 +145,7 @@ class SimResult:
 
     @property
     def t(self) -> np.ndarray:
-        return self.log[:, L_T]
+        return self.log[:, LOG_T]
 
     def col(self, start: int) -> np.ndarray:
         return self.log[:, start:start + 2]
@@ -131,19 +153,19 @@ class SimResult:
     def metrics(self) -> dict:
         """hmi.metrics.tracking_metrics of the true state (MAE, SDE, max per joint; Cartesian), plus
         the keys `itbot sim --json` documents in metres, torque peaks and saturated cycles."""
-        m = tracking_metrics(self.col(L_Q), self.col(L_QREF), self.col(L_XY), self.col(L_XYREF))
+        m = tracking_metrics(self.col(LOG_Q), self.col(LOG_QREF), self.col(LOG_XY), self.col(LOG_XYREF))
         m["cart_mae_m"] = m["cart_mae_mm"] / 1e3
         m["cart_max_err_m"] = m["cart_max_err_mm"] / 1e3
-        m["max_abs_tau_nm"] = np.abs(self.col(L_TAU)).max(axis=0).tolist()
-        m["saturated_cycles"] = self.col(L_SAT).sum(axis=0).astype(int).tolist()
-        m["ripple_rest_nm"] = rest_ripple(self.t, self.col(L_DQREF), self.col(L_TAU))
+        m["max_abs_tau_nm"] = np.abs(self.col(LOG_TAU)).max(axis=0).tolist()
+        m["saturated_cycles"] = self.col(LOG_SAT).sum(axis=0).astype(int).tolist()
+        m["ripple_rest_nm"] = rest_ripple(self.t, self.col(LOG_DQREF), self.col(LOG_TAU))
         m["faults"] = [f"{name} j{joint} at {t:.3f} s" if joint else f"{name} at {t:.3f} s"
                        for t, name, joint in self.faults]
-        m["final_mode"] = MODE_NAMES[int(self.log[-1, L_MODE])]
+        m["final_mode"] = MODE_NAMES[int(self.log[-1, LOG_MODE])]
         m["therapy"] = self.therapy
         if self.has_patient:  # the effort estimate against the patient model's true force
             skip = min(EFFORT_SETTLE, self.log.shape[0] // 2)
-            true, err = self.col(L_F)[skip:], (self.col(L_FHAT) - self.col(L_F))[skip:]
+            true, err = self.col(LOG_F)[skip:], (self.col(LOG_FHAT) - self.col(LOG_F))[skip:]
             m["patient_force_rms_n"] = float(np.sqrt(np.mean(np.sum(true ** 2, axis=1))))
             m["force_estimate_rms_error_n"] = float(np.sqrt(np.nanmean(np.sum(err ** 2, axis=1))))
         return m
@@ -151,8 +173,8 @@ class SimResult:
     def session(self) -> Session:
         """The run as an `hmi.session.Session` (the report's input): estimated angles and speeds, the
         true handle position, the patient-effort estimate."""
-        return Session(self.t - self.t[0], self.col(L_QHAT), self.col(L_DQHAT), self.col(L_XY),
-                       self.col(L_XYREF), self.col(L_TAUH), self.col(L_FHAT),
+        return Session(self.t - self.t[0], self.col(LOG_QHAT), self.col(LOG_DQHAT), self.col(LOG_XY),
+                       self.col(LOG_XYREF), self.col(LOG_TAUH), self.col(LOG_FHAT),
                        f"{self.scenario} ({self.fidelity}, {self.controller})", "itbot sim")
 
 
@@ -191,7 +213,7 @@ def rest_ripple(t: np.ndarray, dq_ref: np.ndarray, tau: np.ndarray) -> list[floa
 def _reference_path(P: np.ndarray, log: np.ndarray) -> None:
     """Fill the Cartesian reference column from the logged joint reference (after the timed run)."""
     for k in range(log.shape[0]):
-        log[k, L_XYREF], log[k, L_XYREF + 1] = fk_k(P, log[k, L_QREF], log[k, L_QREF + 1])
+        log[k, LOG_XYREF], log[k, LOG_XYREF + 1] = fk_k(P, log[k, LOG_QREF], log[k, LOG_QREF + 1])
 
 
 HALL_FAULTS = ("missing", "stuck")
@@ -290,25 +312,25 @@ def _log_row(r: np.ndarray, sens: np.ndarray, out: np.ndarray, DS: np.ndarray, r
              tau: np.ndarray, P: np.ndarray, t: float) -> None:
     """One log row (L_*) from what the cycle saw and wrote; the handle position from the true angles
     on the plant's geometry P."""
-    r[L_T] = t
+    r[LOG_T] = t
     for j in range(2):
-        r[L_Q + j] = sens[SENS_TRUE_Q1 + j]
-        r[L_QREF + j] = DS[C.D_REF + 3 * j]
-        r[L_DQREF + j] = DS[C.D_REF + 3 * j + 1]
-        r[L_QHAT + j] = out[O_QHAT + j]
-        r[L_DQHAT + j] = out[O_DQHAT + j]
-        r[L_DHAT + j] = out[O_DHAT + j]
-        r[L_TAU + j] = tau[j]
-        r[L_SAT + j] = out[O_SAT + j]
-        r[L_F + j] = sens[SENS_FX + j]
-        r[L_COUNT + j] = sens[SENS_COUNT1 + j]
-        r[L_IMEAS + j] = sens[SENS_EFFORT1 + j] if sens[SENS_EFFORT_KIND] == EFFORT_CURRENT else 0.0
-        r[L_TAUH + j] = row[T_TAUP1 + EF_TAU + j]
-        r[L_FHAT + j] = row[T_TAUP1 + EF_F + j]
-        r[L_FHAT_SD + j] = row[T_TAUP1 + EF_F_SD + j]
-    r[L_XY], r[L_XY + 1] = fk_k(P, sens[SENS_TRUE_Q1], sens[SENS_TRUE_Q1 + 1])
-    r[L_MODE] = row[T_MODE]
-    r[L_FAULT] = DS[C.D_FAULT]
+        r[LOG_Q + j] = sens[SENS_TRUE_Q1 + j]
+        r[LOG_QREF + j] = DS[C.D_REF + 3 * j]
+        r[LOG_DQREF + j] = DS[C.D_REF + 3 * j + 1]
+        r[LOG_QHAT + j] = out[O_QHAT + j]
+        r[LOG_DQHAT + j] = out[O_DQHAT + j]
+        r[LOG_DHAT + j] = out[O_DHAT + j]
+        r[LOG_TAU + j] = tau[j]
+        r[LOG_SAT + j] = out[O_SAT + j]
+        r[LOG_F + j] = sens[SENS_FX + j]
+        r[LOG_COUNT + j] = sens[SENS_COUNT1 + j]
+        r[LOG_IMEAS + j] = sens[SENS_EFFORT1 + j] if sens[SENS_EFFORT_KIND] == EFFORT_CURRENT else 0.0
+        r[LOG_TAUH + j] = row[T_TAUP1 + EF_TAU + j]
+        r[LOG_FHAT + j] = row[T_TAUP1 + EF_F + j]
+        r[LOG_FHAT_SD + j] = row[T_TAUP1 + EF_F_SD + j]
+    r[LOG_XY], r[LOG_XY + 1] = fk_k(P, sens[SENS_TRUE_Q1], sens[SENS_TRUE_Q1 + 1])
+    r[LOG_MODE] = row[T_MODE]
+    r[LOG_FAULT] = DS[C.D_FAULT]
 
 
 @njit
@@ -333,7 +355,7 @@ def repeat_cycle(cycle: tuple, n: int) -> None:
 _NONE = np.zeros(0)
 _NO_DIST = np.zeros((0, 1, 2))
 _NO_EVENTS = np.zeros((0, 4))
-_NO_LOG = np.zeros((0, L_SIZE))
+_NO_LOG = np.zeros((0, LOG_SIZE))
 
 
 class SimSession:
@@ -494,7 +516,7 @@ def simulate(ref: np.ndarray, dist: np.ndarray, config: control.ControllerConfig
     total = dist_run.shape[0]
     lead_in = session.b.D[C.D_SEQ] * p.timing.rt_dt
     t_task = (session.b.D[C.D_SEQ] + lead) * p.timing.rt_dt
-    log = np.zeros((total, L_SIZE))
+    log = np.zeros((total, LOG_SIZE))
     start, start_cpu = time.perf_counter(), time.thread_time()
     session.run(total, dist=dist_run, late=late_run, events=events, log=log, t_task=t_task)
     wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu

@@ -30,6 +30,7 @@ from model.jit import njit
 from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core import dfk
 from rt_core.dfk import K_DFK_SIZE, S_DFK_SIZE, S_X, measurement_update_k, row_update_k, time_update_k
+from wire.layout import Field, Layout
 
 KINDS = ("fbc", "fbc_dfk")
 MEASUREMENTS = ("counts", "edges")
@@ -47,37 +48,61 @@ SMOOTHING_MAX = 1.0e4  # rad/s: far above what a 1 kHz loop can smooth
 STATE_NAMES = ("th1", "dth1", "th2", "dth2", "d1", "dd1", "d2", "dd2")
 
 # K: constants. The filter's part (Ad, Bd, Q, R) comes first, laid out by rt_core.dfk.
+CONSTANTS = Layout("controller constants K", (
+    Field("dfk", K_DFK_SIZE, "-", "the filter's Ad, Bd, Q, R (rt_core.dfk.DFK_CONSTANTS)"),
+    Field("kind", 1, "-", "0.0 = fbc, 1.0 = fbc_dfk"),
+    Field("kp", 2, "1/s^2", "proportional gains"),
+    Field("kd", 2, "1/s", "derivative gains"),
+    Field("taumax", 2, "N*m", "joint torque at the peak current limit"),
+    Field("dt", 1, "s", "RT period the filter was discretised for"),
+    Field("model", P_SIZE, "-", "the controller's model, model.arm.pack_model"),
+    Field("act", A_SIZE, "-", "model.actuation.pack_actuation"),
+    Field("fv", 2, "N*m*s/rad", "viscous friction the law compensates, 0 if off"),
+    Field("fc", 2, "N*m", "Coulomb friction the law compensates, 0 if off"),
+    Field("measurement", 1, "-", "index into MEASUREMENTS: 0.0 = the count's bin centre, 1.0 = hall edges"),
+    Field("smooth", 1, "-", "exp(-w T) of the feedback smoothing low-pass (0.0 = off, see below)"),
+    Field("smooth_rest", 1, "-", "the same while the joint's reference rests (rest_smoothing)"),
+    Field("force", 1, "-", "1.0: cancel the measured handle force, tau -= J(q)^T f (force_comp)"),
+    Field("res", 2, "rad", "joint angle per hall count, the width of a count's bin"),
+))
 K_AD = dfk.K_AD
 K_BD = dfk.K_BD
 K_Q = dfk.K_Q
 K_R = dfk.K_R
-K_KIND = K_DFK_SIZE  # 0.0 = fbc, 1.0 = fbc_dfk
-K_KP = K_KIND + 1  # 2 entries (1/s^2)
-K_KD = K_KP + 2  # 2 entries (1/s)
-K_TAUMAX = K_KD + 2  # 2 entries: joint torque at the peak current limit (N m)
-K_DT = K_TAUMAX + 2  # RT period (s) the filter was discretised for
-K_MODEL = K_DT + 1  # P_SIZE entries: the controller's model, model.arm.pack_model
-K_ACT = K_MODEL + P_SIZE  # A_SIZE entries: model.actuation.pack_actuation
-K_FV = K_ACT + A_SIZE  # 2 entries: viscous friction the law compensates (N m s/rad), 0 if off
-K_FC = K_FV + 2  # 2 entries: Coulomb friction the law compensates (N m), 0 if off
-K_MEASUREMENT = K_FC + 2  # index into MEASUREMENTS: 0.0 = the count's bin centre, 1.0 = hall edges
-K_SMOOTH = K_MEASUREMENT + 1  # exp(-w T) of the feedback smoothing low-pass (0.0 = off, see below)
-K_SMOOTH_REST = K_SMOOTH + 1  # the same while the joint's reference rests (rest_smoothing)
-K_FORCE = K_SMOOTH_REST + 1  # 1.0: cancel the measured handle force, tau -= J(q)^T f (force_comp)
-K_RES = K_FORCE + 1  # 2 entries: joint angle per hall count (rad), the width of a count's bin
-K_SIZE = K_RES + 2
+K_KIND = CONSTANTS.offset("kind")
+K_KP = CONSTANTS.offset("kp")
+K_KD = CONSTANTS.offset("kd")
+K_TAUMAX = CONSTANTS.offset("taumax")
+K_DT = CONSTANTS.offset("dt")
+K_MODEL = CONSTANTS.offset("model")
+K_ACT = CONSTANTS.offset("act")
+K_FV = CONSTANTS.offset("fv")
+K_FC = CONSTANTS.offset("fc")
+K_MEASUREMENT = CONSTANTS.offset("measurement")
+K_SMOOTH = CONSTANTS.offset("smooth")
+K_SMOOTH_REST = CONSTANTS.offset("smooth_rest")
+K_FORCE = CONSTANTS.offset("force")
+K_RES = CONSTANTS.offset("res")
+K_SIZE = CONSTANTS.size
 
 FRICTION_EPS = 0.01
 """rad/s: the compensated Coulomb term is fc * v / sqrt(v^2 + eps^2) of the reference speed v, so it
 changes sign smoothly at a reversal instead of kicking the joint."""
 
 # S: mutable state. The filter's prior estimate and covariance come first (rt_core.dfk).
+STATE = Layout("controller state S", (
+    Field("dfk", S_DFK_SIZE, "-", "the filter's prior estimate and covariance (rt_core.dfk.DFK_STATE)"),
+    Field("vt", 2, "rad/s^2", "flat input applied in the last cycle"),
+    Field("tau", 2, "N*m", "joint torque applied in the last cycle"),
+    Field("steps", 1, "cycles", "cycles run since the state was created"),
+    Field("smooth", 4, "rad/s^2", "the two first-order stages of the feedback low-pass per joint"),
+))
 S_P = dfk.S_P
-S_VT = S_DFK_SIZE  # 2 entries: flat input applied in the last cycle (rad/s^2)
-S_TAU = S_VT + 2  # 2 entries: joint torque applied in the last cycle (N m)
-S_STEPS = S_TAU + 2  # cycles run since the state was created
-S_SMOOTH = S_STEPS + 1  # 4 entries: the two first-order stages of the feedback low-pass per joint (rad/s^2)
-S_SIZE = S_SMOOTH + 4
+S_VT = STATE.offset("vt")
+S_TAU = STATE.offset("tau")
+S_STEPS = STATE.offset("steps")
+S_SMOOTH = STATE.offset("smooth")
+S_SIZE = STATE.size
 
 # out: one record per cycle, two entries (joint 1, joint 2) each.
 O_TAU = 0  # saturated joint torque (N m)

@@ -138,6 +138,82 @@ from rt_core.safety import (
     SafetyConfig,
     pack_limits,
 )
+from rt_core.state import (
+    BRAKE_ENGAGED_PHASE,
+    BRAKE_ENGAGING,
+    BRAKE_RELEASED_PHASE,
+    BRAKE_RELEASING,
+    D_ACK_CODE,
+    D_ACK_ID,
+    D_ACK_JOINT,
+    D_ACK_LIMIT,
+    D_ACK_REASON,
+    D_ACK_SEQ,
+    D_ACK_VALUE,
+    D_ACTIVE,
+    D_BRAKE_KEEP,
+    D_BRAKE_N,
+    D_BRAKE_PHASE,
+    D_CMD,
+    D_CMD_ARG,
+    D_CMD_ID,
+    D_DQM,
+    D_EFFORT,
+    D_EMF_IPREV,
+    D_EMF_NEG,
+    D_EMF_POS,
+    D_EMF_PREV,
+    D_EST_INIT,
+    D_EST_N,
+    D_ESTOP_COUNT,
+    D_ESTOP_REQ,
+    D_ESTOP_SEQ,
+    D_FAULT,
+    D_FAULT_CAT1,
+    D_FAULT_HOLD,
+    D_FAULT_JOINT,
+    D_FAULT_LATER,
+    D_FAULT_LIMIT,
+    D_FAULT_SEEN,
+    D_FAULT_SEQ,
+    D_FAULT_VALUE,
+    D_FAULTS_TOTAL,
+    D_FRESH_N,
+    D_GAIN_FROM,
+    D_GAIN_TO,
+    D_HB_ARMED,
+    D_HB_DEADLINE,
+    D_HOLD,
+    D_LAW,
+    D_LIFTED,
+    D_MISS_RUN,
+    D_MODE,
+    D_QHI,
+    D_QLO,
+    D_RAMP_K,
+    D_RAMP_N,
+    D_RECOVERY,
+    D_REF,
+    D_REF_IDX,
+    D_REF_SEL,
+    D_SAT_RUN,
+    D_SEQ,
+    D_SIZE,
+    D_SLOT,
+    D_STALE_RUN,
+    D_STILL_Q,
+    D_STILL_TRAVEL,
+    D_STOP_C,
+    D_STOP_K,
+    D_STOP_N,
+    D_T,
+    D_TASK,
+    D_TH_REQ,
+    D_TH_REQ_SET,
+    D_THERAPY,
+    D_TRIP,
+    D_Z,
+)
 from rt_core.telemetry import (
     DEFAULT_SLOTS,
     T_DDQREF1,
@@ -188,83 +264,6 @@ from wire.state import (
     MODE_RUNNING,
     MODE_STOPPING,
 )
-
-# ------------------------------------------------------------------ daemon state vector D (float64)
-D_MODE = 0  # protocol MODE_* code
-D_SEQ = 1  # cycles run = seq of the next cycle
-D_T = 2  # daemon time of the last cycle (s)
-D_FAULT = 3  # latched fault code (rt_core.safety.F_*), 0 = none; kept until reset
-D_FAULT_JOINT = 4  # its joint (1, 2; 0 = not joint-specific)
-D_FAULT_VALUE = 5  # the offending value (unit of the check)
-D_FAULT_LIMIT = 6  # the limit it broke
-D_FAULT_SEQ = 7  # cycle that latched it
-D_FAULT_LATER = 8  # later fault events (a check going from clear to tripped) since the latch
-D_FAULT_SEEN = 9  # bitmask (1 << code) of every code seen since the latch
-D_ACTIVE = 10  # bitmask of the checks tripping in the last cycle (for edge detection)
-D_FAULTS_TOTAL = 11  # faults latched since start
-D_ESTOP_REQ = 12  # set to 1 by the command thread; the next cycle latches ESTOP and clears it
-D_ESTOP_SEQ = 13  # cycle that took the last e-stop request
-D_ESTOP_COUNT = 14  # e-stop requests taken
-D_CMD = 15  # mailbox: pending command (CMD_*), 0 = empty
-D_CMD_ID = 16  # its id (increasing)
-D_CMD_ARG = 17  # 2 arguments
-D_ACK_ID = 19  # id of the last command taken (written after the other D_ACK_* fields)
-D_ACK_CODE = 20  # ACK_*
-D_ACK_REASON = 21  # R_* when rejected
-D_ACK_JOINT = 22  # joint the reason is about (0 = none)
-D_ACK_VALUE = 23  # value the reason is about
-D_ACK_LIMIT = 24  # limit the reason is about
-D_ACK_SEQ = 25  # cycle that took the command
-D_HB_ARMED = 26  # 1 while the deadman is armed (command thread arms, the cycle disarms when it trips)
-D_HB_DEADLINE = 27  # daemon time (s) by which the next heartbeat is due
-D_EST_INIT = 28  # 1 once the filter was started from a fresh measurement
-D_EST_N = 29  # fresh samples since then
-D_STALE_RUN = 30  # consecutive cycles without a fresh sample
-D_FRESH_N = 31  # fresh samples since the plant was last silent for silence_cycles (liveness)
-D_SAT_RUN = 32  # 2: consecutive saturated cycles per joint
-D_MISS_RUN = 34  # consecutive missed deadlines
-D_HOLD = 35  # 2: position held in ENABLED (rad)
-D_REF_IDX = 37  # row of the active table used in the next RUNNING cycle
-D_REF_SEL = 38  # 1: the cycle took the staged table; the caller makes it the active one (promote)
-D_TASK = 39  # 1 while a task (or the smooth stop that ends it) is running
-D_LIFTED = 40  # 1 while the running task has its limits lifted (no soft-limit check)
-D_STOP_K = 41  # cycle index (1..N) of the smooth stop used in the next STOPPING cycle
-D_STOP_N = 42  # cycles of the smooth stop
-D_STOP_C = 43  # 10: quartic coefficients c0..c4 per joint
-D_RAMP_K = 53  # gain ramp: cycles done
-D_RAMP_N = 54  # gain ramp: cycles in total
-D_GAIN_FROM = 55  # 4: kp1, kp2, kd1, kd2 at the start of the ramp
-D_GAIN_TO = 59  # 4: kp1, kp2, kd1, kd2 at its end
-D_REF = 63  # 6: reference of the last cycle [q1, dq1, ddq1, q2, dq2, ddq2] (control_step's ref)
-D_Z = 69  # Z_SIZE: measurement record fed to the filter in the last cycle (rt_core.control Z_*)
-D_DQM = 77  # 2: control_step's dq_meas: SENS_DQ* of a valid sample (NaN unless the plant measures speed)
-D_TRIP = 79  # scratch of the checks: first code, joint, value, limit, bitmask of this cycle
-D_STILL_Q = 84  # 2: last measured angle per joint that differed from the one before (rad)
-D_STILL_TRAVEL = 86  # 2: reference travel since that reading changed, while torque is on (rad)
-D_EMF_IPREV = 88  # 2: motor current at the end of the previous period (A), for L di/dt
-D_EMF_PREV = 90  # 1 if the previous cycle delivered a fresh current sample (D_EMF_IPREV is its end value)
-D_EMF_POS = 91  # 2: CUSUM of (back-EMF speed - estimate - tolerance) dt, clipped at 0 (rad)
-D_EMF_NEG = 93  # 2: the same for the other sign
-D_FAULT_HOLD = 95  # 1 while a latched fault of hold_faults keeps the torque on: its smooth stop, then holding
-D_BRAKE_PHASE = 96  # BRAKE_* below: where the holding brakes are in their release / engage sequence
-D_BRAKE_N = 97  # cycles since that phase began
-D_BRAKE_KEEP = 98  # 1 while IDLE keeps the torque after `disable` until the brakes clamp (then 0)
-D_FAULT_CAT1 = 99  # 1 when the held fault's stop ends with the brakes, then torque off (Category 1)
-D_RECOVERY = 100  # 1 while enabled in recovery mode (a joint was outside its soft limits at enable)
-D_QLO = 101  # 2: recovery mode: the lower joint bounds in force (rad), ratcheting in towards the soft limit
-D_QHI = 103  # 2: recovery mode: the upper joint bounds in force (rad)
-D_SLOT = 105  # scheduled cycle (grid slot) of this cycle, set before the call: slot - seq = cycles skipped
-D_EFFORT = 106  # W_SIZE: the patient-effort estimate's smoothing state (rt_core.effort W_* layout)
-D_THERAPY = D_EFFORT + W_SIZE  # TW_SIZE: the therapy mode in force and its law's state (rt_core.therapy TW_*)
-D_TH_REQ = D_THERAPY + TW_SIZE  # 4: a therapy request (mode code, bound, damping, force) for CMD_THERAPY
-D_TH_REQ_SET = D_TH_REQ + 4  # 1: the next CMD_START takes the request in D_TH_REQ too (a task's mode)
-D_LAW = D_TH_REQ_SET + 1  # 6: the reference handed to the FBC law, shaped by the therapy mode
-D_SIZE = D_LAW + REF_SIZE
-
-# holding-brake sequence (D_BRAKE_PHASE): released only while the drives hold torque, engaged before
-# the torque is dropped (except Category 0 stops, which drop it at once and let the brakes catch up)
-BRAKE_ENGAGED_PHASE, BRAKE_RELEASING, BRAKE_RELEASED_PHASE, BRAKE_ENGAGING = range(4)
-BRAKE_PHASE_NAMES = ("engaged", "releasing", "released", "engaging")
 
 # mailbox commands, acknowledgements and rejection reasons
 CMD_ENABLE, CMD_DISABLE, CMD_START, CMD_STOP, CMD_RESET, CMD_SET_GAINS, CMD_SET_CONTROLLER = range(1, 8)

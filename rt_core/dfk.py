@@ -17,18 +17,30 @@ from __future__ import annotations
 import numpy as np
 
 from model.jit import njit
+from wire.layout import Field, Layout
 
 # K (constants): the per-joint ZOH model is the same for both joints (same sample time).
-K_AD = 0  # 4x4 row-major Ad of one joint's chain [th, dth, d, dd]
-K_BD = 16  # 4 entries of Bd (flat input vartheta into [th, dth, d, dd])
-K_Q = 20  # 8 diagonal process-noise entries in state order x
-K_R = 28  # 2 diagonal measurement-noise entries (rad^2)
-K_DFK_SIZE = 30
+DFK_CONSTANTS = Layout("DFK constants", (
+    Field("ad", 16, "-", "4x4 row-major Ad of one joint's chain [th, dth, d, dd]"),
+    Field("bd", 4, "-", "Bd (flat input vartheta into [th, dth, d, dd])"),
+    Field("q", 8, "state units^2", "diagonal process noise in state order x"),
+    Field("r", 2, "rad^2", "diagonal measurement noise"),
+))
+K_AD = DFK_CONSTANTS.offset("ad")
+K_BD = DFK_CONSTANTS.offset("bd")
+K_Q = DFK_CONSTANTS.offset("q")
+K_R = DFK_CONSTANTS.offset("r")
+K_DFK_SIZE = DFK_CONSTANTS.size
 
 # S (state): prior estimate and covariance, i.e. what the next measurement update starts from.
-S_X = 0  # 8 entries: x_hat in state order x
-S_P = 8  # 2 blocks of 4x4 row-major covariance over [th, dth, d, dd]; joint j at S_P + 16 j
-S_DFK_SIZE = 40
+DFK_STATE = Layout("DFK state", (
+    Field("x", 8, "state units", "x_hat in state order x"),
+    Field("p", 32, "state units^2", "2 blocks of 4x4 row-major covariance over [th, dth, d, dd]; joint j at "
+          "S_P + 16 j"),
+))
+S_X = DFK_STATE.offset("x")
+S_P = DFK_STATE.offset("p")
+S_DFK_SIZE = DFK_STATE.size
 
 
 def joint_index(j: int) -> tuple[int, int, int, int]:

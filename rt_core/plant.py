@@ -19,43 +19,71 @@ from typing import Any
 
 import numpy as np
 
-# ------------------------------------------------------------------ sensor vector layout (float64)
-SENS_Q1 = 0  # joint-1 angle from the position counts (rad, controller coordinates)
-SENS_Q2 = 1
-SENS_COUNT1 = 2  # raw position counts as read (whole numbers)
-SENS_COUNT2 = 3
-SENS_EFFORT1 = 4  # motor current (A, motor sign) or joint torque actual (N m): see SENS_EFFORT_KIND
-SENS_EFFORT2 = 5
-SENS_EFFORT_KIND = 6  # EFFORT_CURRENT or EFFORT_TORQUE
-SENS_FX = 7  # handle force sensor, base frame (N)
-SENS_FY = 8
-SENS_STATUS1 = 9  # drive status word per joint (CiA 402 statusword bits; STATUS_*)
-SENS_STATUS2 = 10
-SENS_T = 11  # plant timestamp of this sample (s): virtual time in simulation, drive/bus time on hardware
-SENS_FRESH = 12  # 1.0 if this exchange delivered a new sample, 0.0 if the other slots are the old ones
-SENS_FAULT = 13  # plant fault code (FAULT_*), 0 = none
-SENS_TRUE_Q1 = 14  # true joint state where the plant knows it (simulation); NaN on hardware.
-SENS_TRUE_Q2 = 15  # For metrics and tests only: the controller must never read these.
-SENS_TRUE_DQ1 = 16
-SENS_TRUE_DQ2 = 17
-SENS_VOLT1 = 18  # mean motor voltage over this sample's period (V, motor sign); NaN where the plant has
-SENS_VOLT2 = 19  # none. With SENS_IMEAN it gives the motor speed by back-EMF, independent of the counts.
-SENS_IMEAN1 = 20  # mean motor current over the same period (A, motor sign); NaN where none
-SENS_IMEAN2 = 21
-SENS_BRAKE1 = 22  # holding brake per joint as the plant knows it: BRAKE_ENGAGED, BRAKE_RELEASED, or NaN
-SENS_BRAKE2 = 23  # (no feedback: the RT cycle then times the brake by the parameters' delays)
-SENS_EDGE_Q1 = 24  # angle of the last position-count edge in this sample's period (rad: the count boundary
-SENS_EDGE_Q2 = 25  # crossed, exact); NaN when none, or where the plant does not timestamp its edges
-SENS_EDGE_AGE1 = 26  # time from that edge to the sample (s, timestamped by the FPGA clock); NaN with it
-SENS_EDGE_AGE2 = 27
-SENS_DQ1 = 28  # measured joint velocity (rad/s) where a plant measures it exactly (the ideal simulated
-SENS_DQ2 = 29  # plant); NaN everywhere else: the cycle hands it to control_step as dq_meas
-SENS_SIZE = 30
+from wire.layout import Field, Layout
 
-SENS_NAMES = ("q1", "q2", "count1", "count2", "effort1", "effort2", "effort_kind", "fx", "fy",
-              "status1", "status2", "t", "fresh", "fault", "true_q1", "true_q2", "true_dq1", "true_dq2",
-              "volt1", "volt2", "i_mean1", "i_mean2", "brake1", "brake2", "edge_q1", "edge_q2", "edge_age1",
-              "edge_age2", "dq1", "dq2")
+# ------------------------------------------------------------------ sensor vector layout (float64)
+SENSORS = Layout("sensor sample", (
+    Field("q", 2, "rad", "joint angles from the position counts (controller coordinates)"),
+    Field("count", 2, "counts", "raw position counts as read (whole numbers)"),
+    Field("effort", 2, "A or N*m", "motor current (A, motor sign) or joint torque actual (N m): see "
+          "effort_kind"),
+    Field("effort_kind", 1, "-", "EFFORT_CURRENT or EFFORT_TORQUE"),
+    Field("fx", 1, "N", "handle force sensor, base frame, x"),
+    Field("fy", 1, "N", "handle force sensor, base frame, y"),
+    Field("status", 2, "-", "drive status word per joint (CiA 402 statusword bits; STATUS_*)"),
+    Field("t", 1, "s", "plant timestamp of this sample: virtual time in simulation, drive/bus time on "
+          "hardware"),
+    Field("fresh", 1, "-", "1.0 if this exchange delivered a new sample, 0.0 if the other slots are the old "
+          "ones"),
+    Field("fault", 1, "-", "plant fault code (FAULT_*), 0 = none"),
+    Field("true_q", 2, "rad", "true joint angles where the plant knows them (simulation); NaN on hardware. "
+          "For metrics and tests only: the controller must never read these (nor true_dq)"),
+    Field("true_dq", 2, "rad/s", "true joint velocities, as true_q"),
+    Field("volt", 2, "V", "mean motor voltage over this sample's period (motor sign); NaN where the plant "
+          "has none. With i_mean it gives the motor speed by back-EMF, independent of the counts"),
+    Field("i_mean", 2, "A", "mean motor current over the same period (motor sign); NaN where none"),
+    Field("brake", 2, "-", "holding brake per joint as the plant knows it: BRAKE_ENGAGED, BRAKE_RELEASED, "
+          "or NaN (no feedback: the RT cycle then times the brake by the parameters' delays)"),
+    Field("edge_q", 2, "rad", "angle of the last position-count edge in this sample's period (the count "
+          "boundary crossed, exact); NaN when none, or where the plant does not timestamp its edges"),
+    Field("edge_age", 2, "s", "time from that edge to the sample (timestamped by the FPGA clock); NaN with "
+          "it"),
+    Field("dq", 2, "rad/s", "measured joint velocity where a plant measures it exactly (the ideal simulated "
+          "plant); NaN everywhere else: the cycle hands it to control_step as dq_meas"),
+))
+SENS_Q1 = SENSORS.offset("q")
+SENS_Q2 = SENS_Q1 + 1
+SENS_COUNT1 = SENSORS.offset("count")
+SENS_COUNT2 = SENS_COUNT1 + 1
+SENS_EFFORT1 = SENSORS.offset("effort")
+SENS_EFFORT2 = SENS_EFFORT1 + 1
+SENS_EFFORT_KIND = SENSORS.offset("effort_kind")
+SENS_FX = SENSORS.offset("fx")
+SENS_FY = SENSORS.offset("fy")
+SENS_STATUS1 = SENSORS.offset("status")
+SENS_STATUS2 = SENS_STATUS1 + 1
+SENS_T = SENSORS.offset("t")
+SENS_FRESH = SENSORS.offset("fresh")
+SENS_FAULT = SENSORS.offset("fault")
+SENS_TRUE_Q1 = SENSORS.offset("true_q")
+SENS_TRUE_Q2 = SENS_TRUE_Q1 + 1
+SENS_TRUE_DQ1 = SENSORS.offset("true_dq")
+SENS_TRUE_DQ2 = SENS_TRUE_DQ1 + 1
+SENS_VOLT1 = SENSORS.offset("volt")
+SENS_VOLT2 = SENS_VOLT1 + 1
+SENS_IMEAN1 = SENSORS.offset("i_mean")
+SENS_IMEAN2 = SENS_IMEAN1 + 1
+SENS_BRAKE1 = SENSORS.offset("brake")
+SENS_BRAKE2 = SENS_BRAKE1 + 1
+SENS_EDGE_Q1 = SENSORS.offset("edge_q")
+SENS_EDGE_Q2 = SENS_EDGE_Q1 + 1
+SENS_EDGE_AGE1 = SENSORS.offset("edge_age")
+SENS_EDGE_AGE2 = SENS_EDGE_AGE1 + 1
+SENS_DQ1 = SENSORS.offset("dq")
+SENS_DQ2 = SENS_DQ1 + 1
+SENS_SIZE = SENSORS.size
+
+SENS_NAMES = SENSORS.slot_names()  # per slot: q1, q2, count1, ... (joint pairs numbered from 1)
 
 BRAKE_RELEASED = 0.0  # SENS_BRAKE*: the brake is open, the joint is free
 BRAKE_ENGAGED = 1.0  # SENS_BRAKE*: the brake clamps (or the plant cannot tell it is open)

@@ -25,6 +25,7 @@ import numpy as np
 from model.params import ItbotParams
 from rt_core.plant import FAULT_BRAKE
 from rt_core.trajectory import START_TOL
+from wire.layout import Field, Layout
 
 # ------------------------------------------------------------------ fault codes (kernel integers)
 F_NONE = 0
@@ -84,48 +85,103 @@ FAULT_MEANINGS = {
 }
 
 # ------------------------------------------------------------------ limits vector L (read by the kernel)
-L_QMIN = 0  # 2: soft lower joint limits (rad)
-L_QMAX = 2  # 2: soft upper joint limits (rad)
-L_DQMAX = 4  # 2: speed limits (rad/s)
-L_FOLLOW = 6  # 2: following-error limits (rad)
-L_INNOV = 8  # 2: innovation limits (rad)
-L_SAT_N = 10  # cycles of sustained saturation
-L_SILENT_N = 11  # consecutive stale cycles
-L_MISS_N = 12  # consecutive missed deadlines
-L_DT = 13  # RT period (s)
-L_PERIOD_NS = 14  # RT period (ns): a cycle later than this missed its deadline
-L_DECEL = 15  # smooth-stop deceleration limit (rad/s^2)
-L_STOP_MIN = 16  # shortest smooth stop (s)
-L_SETTLE_N = 17  # fresh samples the estimator needs before enable
-L_ALIVE_N = 18  # fresh samples since the plant was last silent that make it "alive" (enable, reset)
-L_START_TOL = 19  # largest distance (rad) between a task's first sample and the estimate at start
-L_HOLD_SPEED = 20  # enable above this speed (rad/s) first stops smoothly
-L_RAMP_N = 21  # cycles over which gain changes are ramped (0 = at once)
-L_HB_TIMEOUT = 22  # deadman timeout (s)
-L_STUCK = 23  # reference travel (rad) with an unchanged reading that means a stuck sensor
-L_EMF_R = 24  # 2: motor terminal resistance (ohm), nominal
-L_EMF_IND = 26  # 2: motor inductance (H)
-L_EMF_K = 28  # 2: back-EMF volts per joint rad/s, DIR N ke
-L_EMF_TOL = 30  # speed difference always tolerated (rad/s, joint)
-L_EMF_RUNC = 31  # relative uncertainty of the resistance: tolerance grows by RUNC R |i| / (N ke)
-L_EMF_TRAVEL = 32  # CUSUM of the speed difference beyond tolerance (rad) that trips SPEED_MISMATCH
-L_HOLD_MASK = 33  # bitmask (1 << code) of the faults answered by a stop and hold (hold_faults)
-L_BRAKE_REL_N = 34  # cycles from the release command until the brakes are open (no feedback), 0 = no brake
-L_BRAKE_ENG_N = 35  # cycles from the engage command until the brakes clamp (no feedback), 0 = no brake
-L_BRAKE_TIMEOUT_N = 36  # cycles a plant with brake feedback may take to confirm a command (PLANT_FAULT)
-L_CAT1_MASK = 37  # bitmask of the faults answered by a stop, then brake, then torque off (category1_faults)
-L_BRAKE_FITTED = 38  # 2: 1.0 where the joint has a holding brake (its feedback counts), else 0.0
-L_REC_MARGIN = 40  # recovery mode: how far (rad) a joint may move beyond where it was, outward
-L_FD_DAMP = 41  # free-drive: damping as a flat acceleration per joint speed (1/s)
-L_FD_SPEED = 42  # free-drive: joint speed (rad/s) above which the damping is stronger
-L_FD_WALL_K = 43  # free-drive: stiffness of the workspace box's virtual walls (N/m)
-L_FD_WALL_B = 44  # free-drive: damping inside them (N s/m)
-L_FD_JOINT_K = 45  # free-drive: stiffness of the virtual walls at the joint ranges (N m/rad)
-L_FD_JOINT_B = 46  # free-drive: damping inside them (N m s/rad)
-L_WS = 47  # 4: the workspace box x_min, x_max, y_min, y_max (m)
-L_QRANGE = 51  # 4: the joint ranges of the parameters q1_min, q1_max, q2_min, q2_max (rad)
-L_WATCHDOG_NS = 55  # largest gap (ns) between the starts of two cycles with torque on (watchdog_gap)
-L_SIZE = 56
+LIMITS = Layout("safety limits L", (
+    Field("qmin", 2, "rad", "soft lower joint limits (rad)"),
+    Field("qmax", 2, "rad", "soft upper joint limits (rad)"),
+    Field("dqmax", 2, "rad/s", "speed limits (rad/s)"),
+    Field("follow", 2, "rad", "following-error limits (rad)"),
+    Field("innov", 2, "rad", "innovation limits (rad)"),
+    Field("sat_n", 1, "cycles", "cycles of sustained saturation"),
+    Field("silent_n", 1, "cycles", "consecutive stale cycles"),
+    Field("miss_n", 1, "cycles", "consecutive missed deadlines"),
+    Field("dt", 1, "s", "RT period (s)"),
+    Field("period_ns", 1, "ns", "RT period (ns): a cycle later than this missed its deadline"),
+    Field("decel", 1, "rad/s^2", "smooth-stop deceleration limit (rad/s^2)"),
+    Field("stop_min", 1, "s", "shortest smooth stop (s)"),
+    Field("settle_n", 1, "samples", "fresh samples the estimator needs before enable"),
+    Field("alive_n", 1, "samples", "fresh samples since the plant was last silent that make it 'alive' "
+          "(enable, reset)"),
+    Field("start_tol", 1, "rad", "largest distance (rad) between a task's first sample and the estimate at "
+          "start"),
+    Field("hold_speed", 1, "rad/s", "enable above this speed (rad/s) first stops smoothly"),
+    Field("ramp_n", 1, "cycles", "cycles over which gain changes are ramped (0 = at once)"),
+    Field("hb_timeout", 1, "s", "deadman timeout (s)"),
+    Field("stuck", 1, "rad", "reference travel (rad) with an unchanged reading that means a stuck sensor"),
+    Field("emf_r", 2, "ohm", "motor terminal resistance (ohm), nominal"),
+    Field("emf_ind", 2, "H", "motor inductance (H)"),
+    Field("emf_k", 2, "V*s/rad", "back-EMF volts per joint rad/s, DIR N ke"),
+    Field("emf_tol", 1, "rad/s", "speed difference always tolerated (rad/s, joint)"),
+    Field("emf_runc", 1, "-", "relative uncertainty of the resistance: tolerance grows by RUNC R |i| / (N "
+          "ke)"),
+    Field("emf_travel", 1, "rad", "CUSUM of the speed difference beyond tolerance (rad) that trips "
+          "SPEED_MISMATCH"),
+    Field("hold_mask", 1, "bitmask", "bitmask (1 << code) of the faults answered by a stop and hold "
+          "(hold_faults)"),
+    Field("brake_rel_n", 1, "cycles", "cycles from the release command until the brakes are open (no "
+          "feedback), 0 = no brake"),
+    Field("brake_eng_n", 1, "cycles", "cycles from the engage command until the brakes clamp (no feedback), "
+          "0 = no brake"),
+    Field("brake_timeout_n", 1, "cycles", "cycles a plant with brake feedback may take to confirm a command "
+          "(PLANT_FAULT)"),
+    Field("cat1_mask", 1, "bitmask", "bitmask of the faults answered by a stop, then brake, then torque off "
+          "(category1_faults)"),
+    Field("brake_fitted", 2, "-", "1.0 where the joint has a holding brake (its feedback counts), else 0.0"),
+    Field("rec_margin", 1, "rad", "recovery mode: how far (rad) a joint may move beyond where it was, "
+          "outward"),
+    Field("fd_damp", 1, "1/s", "free-drive: damping as a flat acceleration per joint speed (1/s)"),
+    Field("fd_speed", 1, "rad/s", "free-drive: joint speed (rad/s) above which the damping is stronger"),
+    Field("fd_wall_k", 1, "N/m", "free-drive: stiffness of the workspace box's virtual walls (N/m)"),
+    Field("fd_wall_b", 1, "N s/m", "free-drive: damping inside them (N s/m)"),
+    Field("fd_joint_k", 1, "N m/rad", "free-drive: stiffness of the virtual walls at the joint ranges (N "
+          "m/rad)"),
+    Field("fd_joint_b", 1, "N m s/rad", "free-drive: damping inside them (N m s/rad)"),
+    Field("ws", 4, "m", "the workspace box x_min, x_max, y_min, y_max (m)"),
+    Field("qrange", 4, "rad", "the joint ranges of the parameters q1_min, q1_max, q2_min, q2_max (rad)"),
+    Field("watchdog_ns", 1, "ns", "largest gap (ns) between the starts of two cycles with torque on "
+          "(watchdog_gap)"),
+))
+L_QMIN = LIMITS.offset("qmin")
+L_QMAX = LIMITS.offset("qmax")
+L_DQMAX = LIMITS.offset("dqmax")
+L_FOLLOW = LIMITS.offset("follow")
+L_INNOV = LIMITS.offset("innov")
+L_SAT_N = LIMITS.offset("sat_n")
+L_SILENT_N = LIMITS.offset("silent_n")
+L_MISS_N = LIMITS.offset("miss_n")
+L_DT = LIMITS.offset("dt")
+L_PERIOD_NS = LIMITS.offset("period_ns")
+L_DECEL = LIMITS.offset("decel")
+L_STOP_MIN = LIMITS.offset("stop_min")
+L_SETTLE_N = LIMITS.offset("settle_n")
+L_ALIVE_N = LIMITS.offset("alive_n")
+L_START_TOL = LIMITS.offset("start_tol")
+L_HOLD_SPEED = LIMITS.offset("hold_speed")
+L_RAMP_N = LIMITS.offset("ramp_n")
+L_HB_TIMEOUT = LIMITS.offset("hb_timeout")
+L_STUCK = LIMITS.offset("stuck")
+L_EMF_R = LIMITS.offset("emf_r")
+L_EMF_IND = LIMITS.offset("emf_ind")
+L_EMF_K = LIMITS.offset("emf_k")
+L_EMF_TOL = LIMITS.offset("emf_tol")
+L_EMF_RUNC = LIMITS.offset("emf_runc")
+L_EMF_TRAVEL = LIMITS.offset("emf_travel")
+L_HOLD_MASK = LIMITS.offset("hold_mask")
+L_BRAKE_REL_N = LIMITS.offset("brake_rel_n")
+L_BRAKE_ENG_N = LIMITS.offset("brake_eng_n")
+L_BRAKE_TIMEOUT_N = LIMITS.offset("brake_timeout_n")
+L_CAT1_MASK = LIMITS.offset("cat1_mask")
+L_BRAKE_FITTED = LIMITS.offset("brake_fitted")
+L_REC_MARGIN = LIMITS.offset("rec_margin")
+L_FD_DAMP = LIMITS.offset("fd_damp")
+L_FD_SPEED = LIMITS.offset("fd_speed")
+L_FD_WALL_K = LIMITS.offset("fd_wall_k")
+L_FD_WALL_B = LIMITS.offset("fd_wall_b")
+L_FD_JOINT_K = LIMITS.offset("fd_joint_k")
+L_FD_JOINT_B = LIMITS.offset("fd_joint_b")
+L_WS = LIMITS.offset("ws")
+L_QRANGE = LIMITS.offset("qrange")
+L_WATCHDOG_NS = LIMITS.offset("watchdog_ns")
+L_SIZE = LIMITS.size
 
 FREE_DRIVE_OVERSPEED_DAMPING = 80.0
 """N m s/rad: free-drive damping of the joint speed above `free_drive_speed`, a torque per rad/s of

@@ -44,8 +44,7 @@ from model.arm import fk_k, pack_model, rest_pose
 from model.jit import compile_notice
 from model.params import ItbotParams
 from rt_core.control import (
-    K_KD,
-    K_KP,
+    CONSTANTS,
     O_QHAT,
     PRESETS,
     ControllerConfig,
@@ -76,27 +75,13 @@ from rt_core.cycle import (
     D_ESTOP_COUNT,
     D_ESTOP_REQ,
     D_ESTOP_SEQ,
-    D_FAULT,
-    D_FAULT_CAT1,
     D_FAULT_HOLD,
-    D_FAULT_JOINT,
-    D_FAULT_LATER,
-    D_FAULT_LIMIT,
-    D_FAULT_SEEN,
-    D_FAULT_SEQ,
-    D_FAULT_VALUE,
-    D_FAULTS_TOTAL,
     D_FRESH_N,
     D_HB_ARMED,
     D_HB_DEADLINE,
     D_MODE,
-    D_QHI,
-    D_QLO,
     D_RECOVERY,
-    D_REF_IDX,
     D_SEQ,
-    D_T,
-    D_TASK,
     D_THERAPY,
     R_BAD_TABLE,
     R_CAUSE_PERSISTS,
@@ -117,7 +102,7 @@ from rt_core.plant import (
     RECOVERY_DONE,
     RECOVERY_FAILED,
     RECOVERY_RUNNING,
-    SENS_BRAKE1,
+    SENSORS,
     Fault,
     Plant,
     PlantError,
@@ -129,13 +114,14 @@ from rt_core.safety import (
     FAULT_NAMES,
     L_ALIVE_N,
     L_BRAKE_TIMEOUT_N,
-    L_HB_TIMEOUT,
     L_QMAX,
     L_QMIN,
     L_SETTLE_N,
+    LIMITS,
     SafetyConfig,
     fault_message,
 )
+from rt_core.state import DAEMON_STATE
 from rt_core.tasks import task_catalog
 from rt_core.therapy import TW_SIZE, TherapyConfig, therapy_status
 from rt_core.trajectory import Phase
@@ -154,6 +140,7 @@ from rtd.security import (
 )
 from rtd.server import CommandRejected, CommandServer
 from rtd.taskbuild import BuildRefused, TaskBuilder, TaskBuildError
+from wire.layout import LayoutView
 from wire.protocol import (
     BAD_ARGS,
     BUSY,
@@ -500,43 +487,44 @@ class RtDaemon:
 
     def status_snapshot(self) -> dict[str, Any]:
         """Mode, fault record, controller, task, loop statistics, publisher counters (plain values)."""
-        d = self.buffers.D.copy()
-        mode = int(d[D_MODE])
-        code = int(d[D_FAULT])
-        seen = int(d[D_FAULT_SEEN])
+        raw = self.buffers.D.copy()
+        d = DAEMON_STATE.view(raw)
+        mode = int(d.mode)
+        code = int(d.fault)
+        seen = int(d.fault_seen)
         names = [FAULT_NAMES[code]] if code else []
         names += [FAULT_NAMES[c] for c in range(1, F_COUNT) if seen >> c & 1 and c != code]
         if mode == MODE_ESTOP:
             names.append("ESTOP")
         fault = None
         if code:
-            fault = {"code": FAULT_NAMES[code], "joint": int(d[D_FAULT_JOINT]),
-                     "value": float(d[D_FAULT_VALUE]), "limit": float(d[D_FAULT_LIMIT]),
-                     "seq": int(d[D_FAULT_SEQ]), "later": int(d[D_FAULT_LATER]),
-                     "holding": bool(d[D_FAULT_HOLD]), "category": self._stop_category(d),
-                     "message": self.fault_text(d)}
-        K = self.buffers.K
-        L = self.buffers.L
+            fault = {"code": FAULT_NAMES[code], "joint": int(d.fault_joint),
+                     "value": float(d.fault_value), "limit": float(d.fault_limit),
+                     "seq": int(d.fault_seq), "later": int(d.fault_later),
+                     "holding": bool(d.fault_hold), "category": self._stop_category(d),
+                     "message": self.fault_text(raw)}
+        K = CONSTANTS.view(self.buffers.K)
+        L = LIMITS.view(self.buffers.L)
         active = self.buffers.active[1]
         loop = self.stats.snapshot()
         loop["skipped"] = self.pacer.skipped
         st = self._motion_status(d)
         st.update({
-            "t": self.now(), "seq": int(d[D_SEQ]), "mode": MODE_NAMES.get(mode, str(mode)), "mode_code": mode,
-            "faults": names, "fault": fault, "faults_total": int(d[D_FAULTS_TOTAL]),
-            "estop": {"count": int(d[D_ESTOP_COUNT]), "seq": int(d[D_ESTOP_SEQ]),
+            "t": self.now(), "seq": int(d.seq), "mode": MODE_NAMES.get(mode, str(mode)), "mode_code": mode,
+            "faults": names, "fault": fault, "faults_total": int(d.faults_total),
+            "estop": {"count": int(d.estop_count), "seq": int(d.estop_seq),
                       "reason": self._estop_reason},
-            "estimator_ready": bool(d[D_EST_INIT] and d[D_EST_N] >= L[L_SETTLE_N]),
+            "estimator_ready": bool(d.est_init and d.est_n >= L.settle_n),
             "controller": self.controller.kind, "controller_label": self.controller_label,
-            "gains": {"kp": [float(K[K_KP]), float(K[K_KP + 1])], "kd": [float(K[K_KD]), float(K[K_KD + 1])]},
-            "brake": {"state": BRAKE_PHASE_NAMES[int(d[D_BRAKE_PHASE])],
+            "gains": {"kp": [float(v) for v in K.kp], "kd": [float(v) for v in K.kd]},
+            "brake": {"state": BRAKE_PHASE_NAMES[int(d.brake_phase)],
                       "engaged": [None if math.isnan(b) else bool(b)
-                                  for b in self.buffers.sens[SENS_BRAKE1:SENS_BRAKE1 + 2]]},
-            "task": self._task_name if d[D_TASK] else None,
-            "therapy": self._therapy_status(d),
-            "task_progress": [int(d[D_REF_IDX]), int(active.shape[0])] if d[D_TASK] else None,
-            "heartbeat": {"armed": bool(d[D_HB_ARMED]), "timeout_s": float(L[L_HB_TIMEOUT]),
-                          "remaining_s": float(d[D_HB_DEADLINE] - d[D_T]) if d[D_HB_ARMED] else None},
+                                  for b in SENSORS.view(self.buffers.sens).brake]},
+            "task": self._task_name if d.task else None,
+            "therapy": self._therapy_status(raw),
+            "task_progress": [int(d.ref_idx), int(active.shape[0])] if d.task else None,
+            "heartbeat": {"armed": bool(d.hb_armed), "timeout_s": L.hb_timeout,
+                          "remaining_s": d.hb_deadline - d.t if d.hb_armed else None},
             "loop": loop, "running": self._running,
             "lease": self.lease.snapshot(), "curve": self.curve is not None,
             "allow_list": self.curve.allowed.snapshot() if self.curve is not None else None,
@@ -552,11 +540,11 @@ class RtDaemon:
         st["next"] = st["notices"][0]["fix"] if st["notices"] else None
         return st
 
-    def _motion_status(self, d: np.ndarray) -> dict[str, Any]:
+    def _motion_status(self, d: LayoutView) -> dict[str, Any]:
         """Where the arm is against its limits, the task's phase, recovery mode (plain values)."""
         L = self.buffers.L
         q = self.buffers.out[O_QHAT:O_QHAT + 2].copy()
-        estimated = bool(d[D_EST_INIT]) and bool(np.all(np.isfinite(q)))
+        estimated = bool(d.est_init) and bool(np.all(np.isfinite(q)))
         arm: dict[str, Any] = {"q": None, "x": None, "outside": [], "inside_workspace": None}
         if estimated:
             x, y = fk_k(self._model, q[0], q[1])
@@ -567,30 +555,31 @@ class RtDaemon:
                                for j in range(2) if not L[L_QMIN + j] <= q[j] <= L[L_QMAX + j]],
                    "inside_workspace": bool(r.ws_x_min <= x <= r.ws_x_max and r.ws_y_min <= y <= r.ws_y_max)}
         phase = None
-        if d[D_TASK]:
-            k = int(d[D_REF_IDX])
-            phase = "stopping" if int(d[D_MODE]) == MODE_STOPPING else next(
+        if d.task:
+            k = int(d.ref_idx)
+            phase = "stopping" if int(d.mode) == MODE_STOPPING else next(
                 (ph.name for ph in self._task_phases if ph.start <= k < ph.stop), None)
         return {"arm": arm, "task_phase": phase,
-                "recovery": {"active": bool(d[D_RECOVERY]),
-                             "lower": [float(d[D_QLO]), float(d[D_QLO + 1])] if d[D_RECOVERY] else None,
-                             "upper": [float(d[D_QHI]), float(d[D_QHI + 1])] if d[D_RECOVERY] else None}}
+                "recovery": {"active": bool(d.recovery),
+                             "lower": [float(v) for v in d.qlo] if d.recovery else None,
+                             "upper": [float(v) for v in d.qhi] if d.recovery else None}}
 
     @staticmethod
-    def _stop_category(d: np.ndarray) -> int:
+    def _stop_category(d: LayoutView) -> int:
         """IEC 60204-1 stop category of the latched fault: 2 held, 1 stopped then braked, 0 torque
         off at once (the brakes catch the arm)."""
-        if d[D_FAULT_CAT1]:  # set when the stop began; stays after the brakes took over
+        if d.fault_cat1:  # set when the stop began; stays after the brakes took over
             return 1
-        return 2 if d[D_FAULT_HOLD] else 0
+        return 2 if d.fault_hold else 0
 
     @staticmethod
-    def fault_text(d: np.ndarray) -> str:
-        """The latched fault of state vector `d` as text ("" when none)."""
-        code = int(d[D_FAULT])
+    def fault_text(D: np.ndarray) -> str:
+        """The latched fault of state vector `D` as text ("" when none)."""
+        d = DAEMON_STATE.view(D)
+        code = int(d.fault)
         if not code:
             return ""
-        return fault_message(code, int(d[D_FAULT_JOINT]), float(d[D_FAULT_VALUE]), float(d[D_FAULT_LIMIT]))
+        return fault_message(code, int(d.fault_joint), d.fault_value, d.fault_limit)
 
     def config_snapshot(self) -> dict[str, Any]:
         """get_config: parameters, controller, safety, daemon settings, tasks, endpoints, plant."""

@@ -49,16 +49,16 @@ def _rms(v):
 @pytest.mark.parametrize("task", ["simple-task", "repetitive-task"])
 def test_handle_force_estimate_tracks_the_patient_force(task, scale):
     unloaded = _run(task, scale, None)
-    config = effort.identify_gravity(unloaded.col(sim.L_QHAT), unloaded.col(sim.L_TAUH))
+    config = effort.identify_gravity(unloaded.col(sim.LOG_QHAT), unloaded.col(sim.LOG_TAUH))
     nominal, plant = pack_model(DEFAULT_PARAMS), pack_model(_scaled(scale))
     for got, k in ((config.gravity_correction1, 5), (config.gravity_correction2, 6)):  # P_G1, P_G2
         assert got == pytest.approx(plant[k] - nominal[k], abs=0.1 + 0.1 * abs(plant[k] - nominal[k]))
     res = _run(task, scale, task, config)
-    true, est = res.col(sim.L_F)[SKIP:], res.col(sim.L_FHAT)[SKIP:]
+    true, est = res.col(sim.LOG_F)[SKIP:], res.col(sim.LOG_FHAT)[SKIP:]
     err = _rms(est - true)
-    sd = res.col(sim.L_FHAT_SD)[SKIP:]
+    sd = res.col(sim.LOG_FHAT_SD)[SKIP:]
     inside = 100 * np.mean(np.all(np.abs(est - true) <= 2 * sd, axis=1))
-    blind_err = _rms(_run(task, scale, task).col(sim.L_FHAT)[SKIP:] - true) if scale != 1.0 else err
+    blind_err = _rms(_run(task, scale, task).col(sim.LOG_FHAT)[SKIP:] - true) if scale != 1.0 else err
     print(f"\n| {task.removesuffix('-task')} | {scale:.1f} | {_rms(true):.2f} | {err:.3f} | "
           f"{100 * err / _rms(true):.1f} | {blind_err:.3f} | {config.gravity_correction1:+.3f}, "
           f"{config.gravity_correction2:+.3f} | {sd[:, 0].mean():.2f}, {sd[:, 1].mean():.2f} | "
@@ -147,7 +147,7 @@ def test_identify_from_a_recording_and_the_daemon_config_takes_it(tmp_path, caps
 
     unloaded = _run("repetitive-task", 1.2, None)
     path = tmp_path / "unloaded.mcap"
-    q, tau = unloaded.col(sim.L_QHAT), unloaded.col(sim.L_TAUH)
+    q, tau = unloaded.col(sim.LOG_QHAT), unloaded.col(sim.LOG_TAUH)
     write_state_mcap(path, ({"t": k * 1e-3, "seq": k, "q_hat": q[k].tolist(), "tau_patient": tau[k].tolist()}
                             for k in range(len(q))))
     assert main(["params", "--identify", str(path), "--json"]) == 0

@@ -69,19 +69,19 @@ def test_pack_drive_holds_the_documented_constants():
     D = fs.pack_drive()
     h, f = P0.timing.fpga_dt, P0.amplifier.current_loop_bandwidth
     for k, j in enumerate(P0.joints):
-        assert D[fs.D_AD1 + k] == pytest.approx(math.exp(-j.resistance * h / j.inductance), rel=1e-15)
-        assert D[fs.D_KE1 + k] == D[fs.D_KT1 + k] == j.kt
-        assert D[fs.D_RES1 + k] == pytest.approx(2.0 * math.pi / 4800.0, rel=1e-15)
+        assert D[fs.DRV_AD1 + k] == pytest.approx(math.exp(-j.resistance * h / j.inductance), rel=1e-15)
+        assert D[fs.DRV_KE1 + k] == D[fs.DRV_KT1 + k] == j.kt
+        assert D[fs.DRV_RES1 + k] == pytest.approx(2.0 * math.pi / 4800.0, rel=1e-15)
         # Exact discrete pole-zero cancellation: close to the continuous 2 pi f (L, R) at 20 kHz ...
-        assert D[fs.D_KP1 + k] == pytest.approx(2 * math.pi * f * j.inductance, rel=0.1)
-        assert D[fs.D_KI1 + k] == pytest.approx(2 * math.pi * f * j.resistance, rel=0.1)
-        assert D[fs.D_I2T1 + k] == pytest.approx((j.current_limit_peak**2 - j.current_limit_cont**2) * 2.0)
-    assert D[fs.D_NSUB] == 20 and D[fs.D_VBUS] == 24.0
+        assert D[fs.DRV_KP1 + k] == pytest.approx(2 * math.pi * f * j.inductance, rel=0.1)
+        assert D[fs.DRV_KI1 + k] == pytest.approx(2 * math.pi * f * j.resistance, rel=0.1)
+        assert D[fs.DRV_I2T1 + k] == pytest.approx((j.current_limit_peak**2 - j.current_limit_cont**2) * 2.0)
+    assert D[fs.DRV_NSUB] == 20 and D[fs.DRV_VBUS] == 24.0
     # ... and converging to it as the substep shrinks.
     fine = replace(P0, timing=replace(P0.timing, fpga_dt=1e-6))
     Df = fs.pack_drive(fine)
-    assert Df[fs.D_KP1] == pytest.approx(2 * math.pi * f * P0.joint1.inductance, rel=5e-3)
-    assert Df[fs.D_KI1 + 1] == pytest.approx(2 * math.pi * f * P0.joint2.resistance, rel=5e-3)
+    assert Df[fs.DRV_KP1] == pytest.approx(2 * math.pi * f * P0.joint1.inductance, rel=5e-3)
+    assert Df[fs.DRV_KI1 + 1] == pytest.approx(2 * math.pi * f * P0.joint2.resistance, rel=5e-3)
 
 
 @pytest.mark.parametrize("bandwidth", [200.0, 500.0, 1000.0])

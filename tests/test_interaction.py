@@ -229,7 +229,7 @@ def hold_with_the_patient(**overrides):
     """4 s of holding the simple task's start point (full fidelity: hall feedback, its chatter) with
     the simple-task hand model: log columns and the handle velocity (finite differences of the FK)."""
     from itbot.scenarios import task_start
-    from itbot.sim import L_F, L_Q, L_QREF, L_T, L_TAU, L_XY, simulate
+    from itbot.sim import LOG_F, LOG_Q, LOG_QREF, LOG_T, LOG_TAU, LOG_XY, simulate
     from model.params import DEFAULT_PARAMS
     from rt_core import control, tasks
 
@@ -239,9 +239,10 @@ def hold_with_the_patient(**overrides):
     inter = pack_interaction(interaction_preset("simple-task", **overrides))
     controller = control.preset("tuned", kind="fbc_dfk")
     log = simulate(ref, dist, controller, "full", DEFAULT_PARAMS, inter, q0=q0).log
-    t, xy = log[:, L_T], log[:, L_XY:L_XY + 2]
-    return {"t": t, "f": log[:, L_F:L_F + 2], "v": np.gradient(xy, t, axis=0), "tau": log[:, L_TAU:L_TAU + 2],
-            "err_deg": np.degrees(log[:, L_QREF:L_QREF + 2] - log[:, L_Q:L_Q + 2])}
+    t, xy = log[:, LOG_T], log[:, LOG_XY:LOG_XY + 2]
+    return {"t": t, "f": log[:, LOG_F:LOG_F + 2], "v": np.gradient(xy, t, axis=0),
+            "tau": log[:, LOG_TAU:LOG_TAU + 2],
+            "err_deg": np.degrees(log[:, LOG_QREF:LOG_QREF + 2] - log[:, LOG_Q:LOG_Q + 2])}
 
 
 def test_a_hold_stays_quiet_while_the_patient_pulls():
@@ -332,7 +333,7 @@ def test_the_patients_differ_as_a_therapist_would_see_it():
     spastic arm, a capable patient needs far less force from the robot than a weak one."""
     from hmi.session import session_metrics
     from itbot import scenarios
-    from itbot.sim import L_F, simulate
+    from itbot.sim import LOG_F, simulate
     from model.params import DEFAULT_PARAMS
 
     sc = scenarios.SCENARIOS["repetitive-task"]
@@ -341,6 +342,6 @@ def test_the_patients_differ_as_a_therapist_would_see_it():
     runs = {n: simulate(ref, dist, sc.controller(), "full", DEFAULT_PARAMS,
                         pack_interaction(INTERACTION_PRESETS[n]))
             for n in ("capable-patient", "weak-patient", "spastic-patient")}
-    rms = {n: np.sqrt(np.mean(np.sum(r.col(L_F) ** 2, axis=1))) for n, r in runs.items()}
+    rms = {n: np.sqrt(np.mean(np.sum(r.col(LOG_F) ** 2, axis=1))) for n, r in runs.items()}
     assert rms["capable-patient"] < 0.3 * rms["weak-patient"]
     assert session_metrics(runs["spastic-patient"].session())["robot_share_pct"] > 85.0

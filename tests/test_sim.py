@@ -10,7 +10,7 @@ import pytest
 
 from itbot.commands.sim import SCENARIO_NAMES
 from itbot.scenarios import SCENARIOS, paper_disturbance, reference, run_scenario
-from itbot.sim import L_F, L_Q, L_QREF, L_TAU, L_XY, L_XYREF
+from itbot.sim import LOG_F, LOG_Q, LOG_QREF, LOG_TAU, LOG_XY, LOG_XYREF
 from model.arm import forward_kinematics
 
 
@@ -81,10 +81,10 @@ def test_hall_quantization_is_what_separates_full_from_ideal(paper_runs):
 def test_logged_cartesian_columns_are_the_forward_kinematics(paper_runs):
     r = paper_runs["paper-s3", "full"]
     for k in (0, 1234, 5999):
-        np.testing.assert_allclose(r.log[k, L_XY:L_XY + 2], forward_kinematics(r.log[k, L_Q:L_Q + 2]),
+        np.testing.assert_allclose(r.log[k, LOG_XY:LOG_XY + 2], forward_kinematics(r.log[k, LOG_Q:LOG_Q + 2]),
                                    atol=1e-12)
-        np.testing.assert_allclose(r.log[k, L_XYREF:L_XYREF + 2],
-                                   forward_kinematics(r.log[k, L_QREF:L_QREF + 2]), atol=1e-12)
+        np.testing.assert_allclose(r.log[k, LOG_XYREF:LOG_XYREF + 2],
+                                   forward_kinematics(r.log[k, LOG_QREF:LOG_QREF + 2]), atol=1e-12)
 
 
 def test_paper_disturbance_drives_the_plant_with_the_opposite_sign_of_xi():
@@ -97,10 +97,10 @@ def test_paper_disturbance_drives_the_plant_with_the_opposite_sign_of_xi():
 def test_simple_task_feels_the_patient_and_stays_accurate():
     r, traj = run_scenario("simple-task", "full")
     m = r.metrics()
-    force = np.linalg.norm(r.col(L_F), axis=1)
+    force = np.linalg.norm(r.col(LOG_F), axis=1)
     assert force.max() > 0.5  # the interaction model really pushes
     assert max(m["max_abs_err_deg"]) < 0.5 and m["cart_max_err_m"] < 2e-3
-    assert np.abs(r.col(L_TAU)).max() > 0.0
+    assert np.abs(r.col(LOG_TAU)).max() > 0.0
     assert not traj.limits_lifted and not r.notes
 
 
@@ -141,15 +141,15 @@ def test_table3_is_the_documented_one_digit_for_digit():
 def test_rest_smoothing_changes_nothing_until_the_reference_rests():
     """The hold's smoothing (ControllerConfig.rest_smoothing) is bumpless and acts at rest only: the
     run is bit for bit the unsmoothed one until a joint's reference first rests, then differs."""
-    from itbot.sim import L_DQREF
+    from itbot.sim import LOG_DQREF
     from rt_core.control import PRESETS
 
     plain = run_scenario("simple-task", "full", 3.5)[0]
     smooth = run_scenario("simple-task", "full", 3.5,
                           controller=PRESETS["tuned"].with_changes(rest_smoothing=30.0))[0]
-    first = int(np.flatnonzero(np.any(plain.col(L_DQREF) == 0.0, axis=1))[0])
+    first = int(np.flatnonzero(np.any(plain.col(LOG_DQREF) == 0.0, axis=1))[0])
     np.testing.assert_array_equal(plain.log[:first], smooth.log[:first])
-    assert not np.array_equal(plain.col(L_TAU), smooth.col(L_TAU))
+    assert not np.array_equal(plain.col(LOG_TAU), smooth.col(LOG_TAU))
 
 
 def test_the_smooth_hold_removes_the_quantization_chatter_at_rest():
@@ -162,7 +162,7 @@ def test_the_smooth_hold_removes_the_quantization_chatter_at_rest():
     from rt_core.control import PRESETS
 
     def max_error_deg(result, after):
-        e = np.abs(result.col(L_Q) - result.col(L_QREF))[result.t >= after]
+        e = np.abs(result.col(LOG_Q) - result.col(LOG_QREF))[result.t >= after]
         return np.degrees(e.max(axis=0))
 
     counts_run = run_scenario("simple-task", "full")[0]
@@ -185,7 +185,7 @@ def test_sim_runs_the_daemon_loop_on_the_virtual_plant_to_the_bit(fidelity):
     from closed_loop import Loop
 
     from drivers.virtual import VirtualPlant
-    from itbot.sim import HOLD_BEFORE_START, L_DQHAT, L_MODE, L_QHAT, L_SAT, L_TAUH
+    from itbot.sim import HOLD_BEFORE_START, LOG_DQHAT, LOG_MODE, LOG_QHAT, LOG_SAT, LOG_TAUH
     from model.params import DEFAULT_PARAMS, with_overrides
     from rt_core import cycle as C
     from rt_core.control import O_DQHAT
@@ -200,7 +200,7 @@ def test_sim_runs_the_daemon_loop_on_the_virtual_plant_to_the_bit(fidelity):
     config = sc.controller()
     if fidelity == "ideal":
         config = config.with_changes(friction_comp=False, measurement="counts")
-    q0 = (sim_run.log[0, L_QREF], sim_run.log[0, L_QREF + 1])
+    q0 = (sim_run.log[0, LOG_QREF], sim_run.log[0, LOG_QREF + 1])
     loop = Loop("vertical", None, plant=VirtualPlant(heavy, q0=q0, interaction=sc.interaction,
                                                      fidelity=fidelity))
     loop.plant.emulation.patient = False  # the simulator's patient takes the handle at the task's start
@@ -230,11 +230,11 @@ def test_sim_runs_the_daemon_loop_on_the_virtual_plant_to_the_bit(fidelity):
     loop.step(len(sim_run.log))
     rows = np.array(loop.rows[first:])
     assert np.all(rows[:-1, T_MODE] == MODE_RUNNING)  # the last cycle ends the (truncated) task
-    np.testing.assert_array_equal(sim_run.log[:, L_MODE], rows[:, T_MODE])
-    for sim_col, row_col in ((L_Q, T_QTRUE1), (L_QREF, T_QREF1), (L_QHAT, T_QHAT1), (L_DQHAT, T_DQHAT1),
-                             (L_TAU, T_TAU1), (L_TAUH, T_TAUP1)):
+    np.testing.assert_array_equal(sim_run.log[:, LOG_MODE], rows[:, T_MODE])
+    for sim_col, row_col in ((LOG_Q, T_QTRUE1), (LOG_QREF, T_QREF1), (LOG_QHAT, T_QHAT1),
+                             (LOG_DQHAT, T_DQHAT1), (LOG_TAU, T_TAU1), (LOG_TAUH, T_TAUP1)):
         np.testing.assert_array_equal(sim_run.col(sim_col), rows[:, row_col:row_col + 2])
-    assert sim_run.faults == [] and sim_run.col(L_SAT).sum() == 0
+    assert sim_run.faults == [] and sim_run.col(LOG_SAT).sum() == 0
     # the mismatch is real: the nominal plant gives another trajectory
     nominal = run_scenario("simple-task", fidelity, 1.5)[0]
-    assert np.abs(nominal.col(L_Q) - sim_run.col(L_Q)).max() > 1e-6
+    assert np.abs(nominal.col(LOG_Q) - sim_run.col(LOG_Q)).max() > 1e-6

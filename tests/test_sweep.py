@@ -201,7 +201,7 @@ def test_faults_latch_in_the_simulated_session_as_in_the_daemon():
     smoothly, held at the stop's end (Category 1, torque on until the brakes clamp); S3 runs clean;
     a hall count stuck from 0.5 s stops S3 with SENSOR_STUCK within its travel of 0.02 rad (the
     daemon's default limits; the paper scenarios' own are wider, itbot.scenarios.paper_safety)."""
-    from itbot.sim import L_DQREF, L_FAULT, L_MODE
+    from itbot.sim import LOG_DQREF, LOG_FAULT, LOG_MODE
     from rt_core.safety import FAULT_CODES, SafetyConfig
     from wire.state import MODE_FAULT
 
@@ -209,9 +209,9 @@ def test_faults_latch_in_the_simulated_session_as_in_the_daemon():
     t, name, joint = r.faults[0]
     assert name == "FOLLOWING_ERROR" and 0.0 < t < 2.0
     after = r.t > t + 1e-9
-    assert np.all(r.log[after, L_MODE] == MODE_FAULT)
-    assert np.all(r.log[after, L_FAULT] == FAULT_CODES["FOLLOWING_ERROR"])
-    assert np.all(r.col(L_DQREF)[-10:] == 0.0)  # the stop has ended: held at rest
+    assert np.all(r.log[after, LOG_MODE] == MODE_FAULT)
+    assert np.all(r.log[after, LOG_FAULT] == FAULT_CODES["FOLLOWING_ERROR"])
+    assert np.all(r.col(LOG_DQREF)[-10:] == 0.0)  # the stop has ended: held at rest
     assert run_scenario("paper-s3", "full", 2.0)[0].faults == []
     stuck = run_scenario("paper-s3", "full", 2.0, hall_faults=(HallFault(0, "stuck", 0.5, duration=1.0),),
                          safety=SafetyConfig())[0]

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from wire.layout import Field, Layout
+
 # --- daemon modes (telemetry "mode" carries the code, itbot/status also the name) ----------------
 MODE_IDLE = 0  # drives disabled, no torque
 MODE_ENABLED = 1  # drives enabled, holding position
@@ -72,5 +74,6 @@ STATE_FIELDS: tuple[StateField, ...] = (
                "NaN where no therapy law runs"),
 )
 STATE_INT_KEYS = frozenset({"seq", "mode", "fault", "slot", "therapy"})  # sent as msgpack ints
-STATE_OFFSETS = {f.key: sum(g.width for g in STATE_FIELDS[:i]) for i, f in enumerate(STATE_FIELDS)}
-STATE_WIDTH = sum(f.width for f in STATE_FIELDS)
+STATE_LAYOUT = Layout("itbot/state sample", (Field(f.key, f.width, f.unit, f.doc) for f in STATE_FIELDS))
+STATE_OFFSETS = STATE_LAYOUT.offsets
+STATE_WIDTH = STATE_LAYOUT.size

@@ -36,7 +36,7 @@ from canopen.sdo import SdoAbortedError
 from drivers.can import cia402 as c4
 from drivers.can.dictionary import find, load_dictionary, value_problem
 from drivers.can.profiles import PDO_INVALID
-from fpga_sim.drive import M_DQ1, M_Q1
+from fpga_sim.drive import MEASUREMENT
 from fpga_sim.process import Emulation
 from model.params import DEFAULT_PARAMS, ItbotParams
 
@@ -331,7 +331,8 @@ class SharedPhysics:
     def latch(self) -> np.ndarray:
         """The measurement at this SYNC (what the devices sample), with the true state copied."""
         m = self.emulation.meas
-        self.true_state[:] = (m[M_Q1], m[M_Q1 + 1], m[M_DQ1], m[M_DQ1 + 1])
+        true = MEASUREMENT.view(m)
+        self.true_state[:] = (*true.q, *true.dq)
         return m
 
     def step(self) -> None:

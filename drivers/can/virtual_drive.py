@@ -51,7 +51,7 @@ from drivers.can import VIRTUAL_DEVICES
 from drivers.can import cia402 as c4
 from drivers.can.dictionary import find
 from drivers.can.virtual_bus import ABORT_VALUE_RANGE, BusDevices, Cia301Device
-from fpga_sim.drive import M_COUNT1, M_DQ1, M_I1
+from fpga_sim.drive import MEASUREMENT
 from model.params import ItbotParams, JointDriveParams
 
 EPOS4_DICTIONARY = Path(__file__).with_name("devices") / "epos4_module_50_5_fw0150.xdd"
@@ -207,10 +207,11 @@ class _Axis(Cia301Device):
     def sample(self, meas: np.ndarray, dir_n: float) -> None:
         """Process data from the emulation's measurement: halls, current, motor speed."""
         k = self.k
-        self.position = int(meas[M_COUNT1 + k])
+        m = MEASUREMENT.view(meas)
+        self.position = int(m.count[k])
         rated_nm = self.rated_torque * self.RATED_TORQUE_UNIT_NM
-        self.torque = max(-32768, min(32767, round(meas[M_I1 + k] * self.drive_kt() * 1000.0 / rated_nm)))
-        rpm = dir_n * meas[M_DQ1 + k] * 60.0 / (2.0 * np.pi)
+        self.torque = max(-32768, min(32767, round(m.i[k] * self.drive_kt() * 1000.0 / rated_nm)))
+        rpm = dir_n * m.dq[k] * 60.0 / (2.0 * np.pi)
         self.velocity = round(rpm * self.velocity_units_per_rpm())
 
 

@@ -37,7 +37,7 @@ from drivers.can.zb12 import (
     OD_DIGITAL_OUT,
     OD_ENCODER_POSITION,
 )
-from fpga_sim.drive import M_COUNT1, M_I1
+from fpga_sim.drive import MEASUREMENT
 from model.params import ItbotParams
 
 REFERENCE_RANGE_V = 10.0  # the ZB12A8's analog reference input, +-10 V
@@ -138,13 +138,13 @@ class Zb12Rig(BusDevices):
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.syncs += 1
-        m = self.physics.latch()
+        m = MEASUREMENT.view(self.physics.latch())
         io = self.io
         io.latch_rpdos()
         faults = 0
         for k, (amp, encoder) in enumerate(zip(self.amplifiers, self.encoders, strict=True)):
-            encoder.position_value = int(m[M_COUNT1 + k]) & 0xFFFFFFFF
-            monitor = round(m[M_I1 + k] * self._monitor_counts_per_amp)
+            encoder.position_value = int(m.count[k]) & 0xFFFFFFFF
+            monitor = round(m.i[k] * self._monitor_counts_per_amp)
             setattr(io, f"monitor{k + 1}", max(-32767, min(32767, monitor)))
             faults |= int(amp.faulted) << k
         io.inputs = faults

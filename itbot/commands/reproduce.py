@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
     from hmi.plots import plot_joint_tracking
     from itbot.scenarios import run_scenario
-    from itbot.sim import L_Q, L_QREF, L_TAU
+    from itbot.sim import LOG_Q, LOG_QREF, LOG_TAU
 
     out = Path(args.out)
     results = {}
@@ -67,8 +67,8 @@ def run(args: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
             r, _ = run_scenario(name, fidelity, args.duration, quiet=(i > 0))
             results[name, fidelity] = r.metrics()
-            plot_joint_tracking(out / f"{name}-{fidelity}.png", r.t, r.col(L_Q), r.col(L_QREF),
-                                r.col(L_TAU), f"{name} ({fidelity} fidelity, {r.controller})")
+            plot_joint_tracking(out / f"{name}-{fidelity}.png", r.t, r.col(LOG_Q), r.col(LOG_QREF),
+                                r.col(LOG_TAU), f"{name} ({fidelity} fidelity, {r.controller})")
     text = table(results)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(text)

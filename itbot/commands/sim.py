@@ -165,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
         if plant is not None:
             notes.append(f"plant parameters from {args.plant_config} (the controller's model: "
                          f"{args.config or 'defaults'})")
-    from itbot.sim import L_F, L_FHAT, L_FHAT_SD, L_Q, L_QREF, L_TAU, L_XY, L_XYREF
+    from itbot.sim import LOG_F, LOG_FHAT, LOG_FHAT_SD, LOG_Q, LOG_QREF, LOG_TAU, LOG_XY, LOG_XYREF
 
     result.notes[:0] = notes
     m = result.metrics()
@@ -178,12 +178,12 @@ def run(args: argparse.Namespace) -> int:
         out = Path(args.plot)
         title = f"{result.scenario} ({result.fidelity}, {result.controller})"
         files = [plot_joint_tracking(out / f"{result.scenario}-{result.fidelity}-joints.png", result.t,
-                                     result.col(L_Q), result.col(L_QREF), result.col(L_TAU), title),
+                                     result.col(LOG_Q), result.col(LOG_QREF), result.col(LOG_TAU), title),
                  plot_cartesian(out / f"{result.scenario}-{result.fidelity}-cartesian.png", result.t,
-                                result.col(L_XY), result.col(L_XYREF), title)]
+                                result.col(LOG_XY), result.col(LOG_XYREF), title)]
         if result.has_patient:
             files.append(plot_effort(out / f"{result.scenario}-{result.fidelity}-effort.png", result.t,
-                                     result.col(L_FHAT), result.col(L_FHAT_SD), result.col(L_F),
+                                     result.col(LOG_FHAT), result.col(LOG_FHAT_SD), result.col(LOG_F),
                                      f"{title}: patient handle force", "true (patient model)"))
         summary["plots"] = [str(f) for f in files]
     if args.report:
