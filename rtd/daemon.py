@@ -54,7 +54,6 @@ from rt_core.control import (
 from rt_core.cycle import (
     ACK_INVALID_STATE,
     ACK_OK,
-    BRAKE_PHASE_NAMES,
     BRAKE_RELEASED_PHASE,
     CMD_DISABLE,
     CMD_ENABLE,
@@ -121,7 +120,7 @@ from rt_core.safety import (
     SafetyConfig,
     fault_message,
 )
-from rt_core.state import DAEMON_STATE
+from rt_core.state import BRAKE_PHASE_NAMES, DAEMON_STATE
 from rt_core.tasks import task_catalog
 from rt_core.therapy import TW_SIZE, TherapyConfig, therapy_status
 from rt_core.trajectory import Phase
