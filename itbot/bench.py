@@ -22,7 +22,6 @@ import math
 import os
 import platform
 import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -134,12 +133,12 @@ def bench_sim_cost(periods: int) -> dict[str, float]:
     from itbot import sim
     from model.params import DEFAULT_PARAMS
     from rt_core import control
-    from rt_core import cycle as C
+    from rt_core import mailbox as MB
 
     session = sim.open_session(DEFAULT_PARAMS, DEFAULT_PARAMS, control.preset("paper-s3", kind="fbc_dfk"),
                                "full", np.array([0.3, 1.1]), None, None, None)
     session.run(200)
-    session.command(C.CMD_ENABLE)
+    session.command(MB.CMD_ENABLE)
     session.run(500)  # the brakes open: the hold's steady state
     b = session.b
     plant = session.plant.kernel_args()
@@ -265,29 +264,23 @@ def format_sweep(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def time_to_status(cache_dir: str | None, timeout_s: float = 300.0) -> float:
     """Seconds from spawning `itbot rt --plant virtual` until its `status` says the RT loop runs
     (the command server answers earlier, while the kernels still compile)."""
     import msgpack
     import zmq
 
-    cmd_ep = f"tcp://127.0.0.1:{_free_port()}"
-    tel_ep = f"tcp://127.0.0.1:{_free_port()}"
+    from hmi.launch import free_tcp_endpoint
+    from wire.worker import start_itbot
+
+    cmd_ep, tel_ep = free_tcp_endpoint(), free_tcp_endpoint()
     env = dict(os.environ)
     if cache_dir is not None:
         env["ITBOT_CACHE_DIR"] = cache_dir
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "itbot", "rt", "--plant", "virtual", "--quiet",
-                             "--command-endpoint", cmd_ep, "--telemetry-endpoint", tel_ep], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = start_itbot("rt", ["--plant", "virtual", "--quiet", "--command-endpoint", cmd_ep,
+                              "--telemetry-endpoint", tel_ep], env=env,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     ctx = zmq.Context.instance()
     try:
         while time.perf_counter() - t0 < timeout_s:

@@ -37,10 +37,11 @@ import numpy as np
 import zmq
 
 from hmi.client import curve_options
-from itbot.bench import _free_port
+from hmi.launch import free_tcp_endpoint
 from rtd.security import generate_keys
 from rtd.server import HARD_LIMIT_FACTOR
 from wire.protocol import MAX_REQUEST_BYTES
+from wire.worker import start_itbot
 
 CONFIG = """[robot]
 mounting = "horizontal"
@@ -274,8 +275,8 @@ class Scenario:
     def __init__(self, work: Path, curve: bool = False, nofile: int | None = None,
                  priority: int | None = None) -> None:
         self.work = work
-        self.cmd = f"tcp://127.0.0.1:{_free_port()}"
-        self.tel = f"tcp://127.0.0.1:{_free_port()}"
+        self.cmd = free_tcp_endpoint()
+        self.tel = free_tcp_endpoint()
         security = ""
         self.sockopts: dict[int, Any] = {}
         if curve:
@@ -292,10 +293,9 @@ class Scenario:
         limit = (lambda: resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))) if nofile else None
         self.log = open(work / "daemon.log", "w+")
         fifo = ["--priority", str(priority)] if priority else []
-        self.proc = subprocess.Popen([sys.executable, "-m", "itbot", "rt", "--config", str(config),
-                                      "--command-endpoint", self.cmd, "--telemetry-endpoint", self.tel,
-                                      *fifo],
-                                     stdout=self.log, stderr=subprocess.STDOUT, preexec_fn=limit)
+        self.proc = start_itbot("rt", ["--config", str(config), "--command-endpoint", self.cmd,
+                                       "--telemetry-endpoint", self.tel, *fifo],
+                                stdout=self.log, stderr=subprocess.STDOUT, preexec_fn=limit)
         self.ctx = zmq.Context()
         self.attacker: subprocess.Popen | None = None
         self._wait_running()

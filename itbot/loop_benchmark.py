@@ -48,6 +48,7 @@ import numpy as np
 import zmq
 
 from wire.protocol import SeqTracker
+from wire.worker import start_itbot
 
 PERIOD_S = 1e-3
 Q0 = (0.3324, 1.1040)  # rad: the default reach's start point (IK of (0.15, 0.25) m), so the task starts there
@@ -347,10 +348,9 @@ def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, es
         histfile = Path(tmp) / "cyclictest.hist"
         config = Path(tmp) / "bench.toml"
         config.write_text(bench_config(daemon_toml))
-        argv = [python, "-m", "itbot", "rt", "--quiet", "--plant", "virtual", "--config", str(config),
-                "--plant-opt", f"q0=[{Q0[0]}, {Q0[1]}]", "--command-endpoint", cmd_ep,
-                "--telemetry-endpoint", tel_ep, *daemon_args]
-        daemon = subprocess.Popen(argv, stdin=subprocess.DEVNULL)
+        daemon = start_itbot("rt", ["--quiet", "--plant", "virtual", "--config", str(config),
+                                    "--plant-opt", f"q0=[{Q0[0]}, {Q0[1]}]", "--command-endpoint", cmd_ep,
+                                    "--telemetry-endpoint", tel_ep, *daemon_args], python=python)
         ctx = zmq.Context()
         telemetry = _Telemetry(ctx, tel_ep)
         c = _Commands(ctx, cmd_ep)

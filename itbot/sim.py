@@ -40,6 +40,8 @@ from model.jit import compile_notice, njit
 from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core import control
 from rt_core import cycle as C
+from rt_core import mailbox as MB
+from rt_core import state as ST
 from rt_core.control import O_DHAT, O_DQHAT, O_QHAT, O_SAT
 from rt_core.effort import EF_F, EF_F_SD, EF_TAU, pack_effort
 from rt_core.plant import EFFORT_CURRENT, SENS_COUNT1, SENS_EFFORT1, SENS_EFFORT_KIND, SENS_FX, SENS_TRUE_Q1
@@ -295,14 +297,14 @@ def _drive(V: np.ndarray, A: np.ndarray, D: np.ndarray, P: np.ndarray, X: np.nda
         if late.shape[0] > 0:
             X[X_LATE] = late[k]
         exchange_k(V, A, D, P, X, I, patient, hand, command, tau_dist, f_ext, meas, rpc, tau, sens)
-        seq = DS[C.D_SEQ]
-        DS[C.D_SLOT] = seq
+        seq = DS[ST.D_SEQ]
+        DS[ST.D_SLOT] = seq
         t = seq * dt
         C.rt_cycle(sens, K, S, S0, out, ref, staged, serial, DS, L, K_staged, S0_staged, ring, ring_seq, row,
                    tau, E, TH, t, 0, period_ns, 0)
         if log.shape[0] > 0:
             _log_row(log[k], sens, out, DS, row, tau, P, t - t_task)
-        if until_ack > 0.0 and DS[C.D_ACK_ID] == until_ack:
+        if until_ack > 0.0 and DS[ST.D_ACK_ID] == until_ack:
             return k + 1
     return n
 
@@ -315,8 +317,8 @@ def _log_row(r: np.ndarray, sens: np.ndarray, out: np.ndarray, DS: np.ndarray, r
     r[LOG_T] = t
     for j in range(2):
         r[LOG_Q + j] = sens[SENS_TRUE_Q1 + j]
-        r[LOG_QREF + j] = DS[C.D_REF + 3 * j]
-        r[LOG_DQREF + j] = DS[C.D_REF + 3 * j + 1]
+        r[LOG_QREF + j] = DS[ST.D_REF + 3 * j]
+        r[LOG_DQREF + j] = DS[ST.D_REF + 3 * j + 1]
         r[LOG_QHAT + j] = out[O_QHAT + j]
         r[LOG_DQHAT + j] = out[O_DQHAT + j]
         r[LOG_DHAT + j] = out[O_DHAT + j]
@@ -330,7 +332,7 @@ def _log_row(r: np.ndarray, sens: np.ndarray, out: np.ndarray, DS: np.ndarray, r
         r[LOG_FHAT_SD + j] = row[T_TAUP1 + EF_F_SD + j]
     r[LOG_XY], r[LOG_XY + 1] = fk_k(P, sens[SENS_TRUE_Q1], sens[SENS_TRUE_Q1 + 1])
     r[LOG_MODE] = row[T_MODE]
-    r[LOG_FAULT] = DS[C.D_FAULT]
+    r[LOG_FAULT] = DS[ST.D_FAULT]
 
 
 @njit
@@ -392,7 +394,7 @@ class SimSession:
             fault = _latched(b.D, b.params, 0.0)
             latched = f", fault {fault[0][1]} joint {fault[0][2]} at {fault[0][0]:.3f} s" if fault else ""
             raise SimError(f"the RT cycle did not take command {cmd} in the simulated session: {what} "
-                           f"(mode {MODE_NAMES[int(b.D[C.D_MODE])]}{latched})", fault)
+                           f"(mode {MODE_NAMES[int(b.D[ST.D_MODE])]}{latched})", fault)
         return ran
 
 
@@ -447,21 +449,21 @@ def start_task(session: SimSession, ref: np.ndarray, limits_lifted: bool,
         raise SimError(f"the estimate did not read still within {COMMAND_TIMEOUT:g} s with the torque off "
                        f"(speeds {b.out[O_DQHAT]:.3g} / {b.out[O_DQHAT + 1]:.3g} rad/s, hold_speed "
                        f"{b.L[L_HOLD_SPEED]:g} rad/s): enable would plan a stop while the brakes clamp")
-    session.command(C.CMD_ENABLE)
+    session.command(MB.CMD_ENABLE)
     for _ in range(round(COMMAND_TIMEOUT / b.params.timing.rt_dt)):
-        if b.D[C.D_MODE] == MODE_ENABLED:
+        if b.D[ST.D_MODE] == MODE_ENABLED:
             break
         session.run(1)
     if controller is not None:
         b.stage_controller(controller)
-        session.command(C.CMD_SET_CONTROLLER)
+        session.command(MB.CMD_SET_CONTROLLER)
         session.run(int(b.L[L_RAMP_N]) + 1)  # the gains ramp to the new ones while holding
     session.run(round(HOLD_BEFORE_START / b.params.timing.rt_dt))
     # planned from where the estimate is now, as the daemon's task builder plans it (a weak hold, plain
     # FBC under an unmodelled payload, sags away from the hold point)
     table, lead = session_table(ref, b.out[O_QHAT:O_QHAT + 2].copy(), b.params, b.L[L_START_TOL])
     b.stage_therapy(therapy, with_start=True)
-    session.command(C.CMD_START, b.stage_task(table), 1.0 if limits_lifted else 0.0)
+    session.command(MB.CMD_START, b.stage_task(table), 1.0 if limits_lifted else 0.0)
     return table, lead
 
 
@@ -514,8 +516,8 @@ def simulate(ref: np.ndarray, dist: np.ndarray, config: control.ControllerConfig
     session.plant.emulation.patient_joins()
     dist_run, late_run, events = _run_inputs(table.shape[0], lead, dist, late, hall_faults, p)
     total = dist_run.shape[0]
-    lead_in = session.b.D[C.D_SEQ] * p.timing.rt_dt
-    t_task = (session.b.D[C.D_SEQ] + lead) * p.timing.rt_dt
+    lead_in = session.b.D[ST.D_SEQ] * p.timing.rt_dt
+    t_task = (session.b.D[ST.D_SEQ] + lead) * p.timing.rt_dt
     log = np.zeros((total, LOG_SIZE))
     start, start_cpu = time.perf_counter(), time.thread_time()
     session.run(total, dist=dist_run, late=late_run, events=events, log=log, t_task=t_task)
@@ -527,7 +529,7 @@ def simulate(ref: np.ndarray, dist: np.ndarray, config: control.ControllerConfig
                        rtf_cpu=total * p.timing.rt_dt / cpu if cpu > 0 else math.inf,
                        faults=_latched(session.b.D, p, t_task),
                        lead_in=lead_in + lead * p.timing.rt_dt,
-                       therapy=therapy_status(session.b.D[C.D_THERAPY:C.D_THERAPY + TW_SIZE]))
+                       therapy=therapy_status(session.b.D[ST.D_THERAPY:ST.D_THERAPY + TW_SIZE]))
     if lead:
         result.notes.append(f"an approach move of {lead * p.timing.rt_dt:.3f} s from rest led into the "
                             "reference's moving first sample (not in the log)")
@@ -558,10 +560,11 @@ def _run_inputs(total: int, lead: int, dist: np.ndarray, late: np.ndarray, hall_
 def _latched(DS: np.ndarray, params: ItbotParams, t_task: float) -> list[tuple[float, str, int]]:
     """The fault the cycle latched (time since the task's start, name, joint), then every other code
     seen since, or []."""
-    code = int(DS[C.D_FAULT])
+    d = ST.DAEMON_STATE.view(DS)
+    code = int(d.fault)
     if code == 0:
         return []
-    t = DS[C.D_FAULT_SEQ] * params.timing.rt_dt - t_task
-    seen = int(DS[C.D_FAULT_SEEN]) & ~(1 << code)
+    t = d.fault_seq * params.timing.rt_dt - t_task
+    seen = int(d.fault_seen) & ~(1 << code)
     others = [(t, FAULT_NAMES[c], 0) for c in range(len(FAULT_NAMES)) if seen >> c & 1]
-    return [(t, FAULT_NAMES[code], int(DS[C.D_FAULT_JOINT])), *others]
+    return [(t, FAULT_NAMES[code], int(d.fault_joint)), *others]

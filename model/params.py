@@ -24,6 +24,39 @@ def param_field(default: Any, unit: str, source: str) -> Any:
     return field(default=default, metadata={"unit": unit, "source": source})
 
 
+def bounded_field(default: Any, unit: str, lo: float, hi: float, source: str, *, integer: bool = False,
+                  lo_open: bool = False) -> Any:
+    """A `param_field` with the range a configuration may set: [lo, hi], or (lo, hi] with `lo_open`;
+    `integer` for counts (cycles, samples). `check_field` enforces it, with one message format for
+    every configuration table ([safety], [therapy], [daemon], [security])."""
+    return field(default=default, metadata={"unit": unit, "source": source, "lo": lo, "hi": hi,
+                                            "integer": integer, "lo_open": lo_open})
+
+
+def check_bounded(where: str, value: Any, lo: float, hi: float, unit: str = "", *, integer: bool = False,
+                  lo_open: bool = False, bound_name: str = "") -> float | int:
+    """`value` as an int (`integer`) or a float inside the range, else ValueError in one line:
+    "WHERE = VALUE: must be ..." naming the unit, the range and, with `bound_name`, the setting
+    that bounds it. True/False and non-numbers are refused, NaN and infinities too."""
+    u = f" {unit}" if unit else ""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{where} = {value!r}: must be a number" + (f" ({unit})" if unit else ""))
+    if not math.isfinite(value):
+        raise ValueError(f"{where} = {value!r}: must be a finite number" + (f" ({unit})" if unit else ""))
+    if integer and isinstance(value, float) and not value.is_integer():
+        raise ValueError(f"{where} = {value!r}: must be a whole number" + (f" of {unit}" if unit else ""))
+    if not ((value > lo if lo_open else value >= lo) and value <= hi):
+        what = f" ({bound_name})" if bound_name else ""
+        raise ValueError(f"{where} = {value!r}: must be in {'(' if lo_open else '['}{lo:g}, {hi:g}]{u}{what}")
+    return int(value) if integer else float(value)
+
+
+def check_field(where: str, value: Any, metadata: Any) -> float | int:
+    """`check_bounded` with the range and unit a `bounded_field` declared."""
+    return check_bounded(where, value, metadata["lo"], metadata["hi"], metadata["unit"],
+                         integer=metadata["integer"], lo_open=metadata["lo_open"])
+
+
 @dataclass(frozen=True)
 class RobotParams:
     """Links, mass properties, mounting, joint ranges and workspace (joint-side quantities)."""

@@ -8,23 +8,20 @@ task / stop progress, at most one mailbox command) -> torque output (zero in the
 e-stop is latched; a fault of `hold_faults` instead stops smoothly and holds) -> telemetry row ->
 `ring_write_k`. It never allocates, logs or does I/O.
 
-All mutable daemon state lives in one float64 vector D (layout `D_*` below); limits in L
-(`rt_core.safety.L_*`). Commands reach the cycle through a mailbox inside D: the command thread writes
-the arguments (and any staged arrays), then `D_CMD_ID`, then `D_CMD`; the cycle takes the command at
-its end (so mode checks and the change are atomic at the cycle boundary), writes the `D_ACK_*` fields,
-then `D_ACK_ID`, then clears `D_CMD`. `RtBuffers` allocates everything and wraps that handshake for
-the daemon and for the tests. docs/STATE_MACHINE.md describes states, transitions and faults.
+The cycle's pieces live beside what they belong to: the daemon state vector D and the predicates
+on it (`rt_core.state`, layout `DAEMON_STATE`), the safety checks beside their limits L and fault
+codes (`rt_core.safety`: `run_checks`, `recovery_step`), the smooth-stop planner (`rt_core.stop`),
+and the mailbox (`rt_core.mailbox`: command codes, the `CMD_MODES` table, `take_command`). This
+module keeps the order of the cycle, the fault latch and the mode transitions, the brakes and the
+telemetry row, and `RtBuffers`, which allocates everything and wraps the mailbox handshake for the
+daemon and for the tests. docs/STATE_MACHINE.md describes states, transitions and faults.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
-from numba import types
-from numba.extending import intrinsic
 
 from model.arm import P_SIZE, fk_k, jacobian_k, mass_k, solve_mass_k
 from model.jit import njit
@@ -36,13 +33,10 @@ from rt_core.control import (
     K_MODEL,
     O_DHAT,
     O_DQHAT,
-    O_INNOV,
     O_IREF,
     O_QHAT,
-    O_SAT,
     O_SIZE,
     O_TAU,
-    O_TAU_RAW,
     Z_AGE,
     Z_EDGE,
     Z_FX,
@@ -54,13 +48,13 @@ from rt_core.control import (
 )
 from rt_core.dfk import S_X
 from rt_core.effort import EF_SIZE, W_SIZE, EffortConfig, effort_step_k, pack_effort
+from rt_core.mailbox import CMD_START, Ack, fence, take_command
 from rt_core.plant import (
     ACT_BRAKE,
     ACT_SIZE,
     BRAKE_ENGAGED,
     BRAKE_RELEASED,
     EFFORT_CURRENT,
-    FAULT_BRAKE,
     SENS_BRAKE1,
     SENS_DQ1,
     SENS_EDGE_AGE1,
@@ -70,73 +64,31 @@ from rt_core.plant import (
     SENS_FAULT,
     SENS_FRESH,
     SENS_FX,
-    SENS_IMEAN1,
     SENS_Q1,
-    SENS_STATUS1,
     SENS_TRUE_Q1,
-    SENS_VOLT1,
-    STATUS_FAULT,
     new_sensors,
 )
 from rt_core.safety import (
-    F_DEADLINE,
-    F_ESTIMATOR,
-    F_FOLLOWING,
-    F_HEARTBEAT,
-    F_INNOVATION,
-    F_JOINT_LIMIT,
-    F_PLANT_FAULT,
-    F_PLANT_SILENT,
-    F_SATURATION,
-    F_SENSOR_INVALID,
-    F_SENSOR_STUCK,
-    F_SPEED_MISMATCH,
-    F_VELOCITY,
-    F_WATCHDOG,
     FREE_DRIVE_OVERSPEED_DAMPING,
-    L_ALIVE_N,
     L_BRAKE_ENG_N,
     L_BRAKE_FITTED,
     L_BRAKE_REL_N,
-    L_BRAKE_TIMEOUT_N,
     L_CAT1_MASK,
-    L_DECEL,
-    L_DQMAX,
     L_DT,
-    L_EMF_IND,
-    L_EMF_K,
-    L_EMF_R,
-    L_EMF_RUNC,
-    L_EMF_TOL,
-    L_EMF_TRAVEL,
     L_FD_DAMP,
     L_FD_JOINT_B,
     L_FD_JOINT_K,
     L_FD_SPEED,
     L_FD_WALL_B,
     L_FD_WALL_K,
-    L_FOLLOW,
-    L_HB_TIMEOUT,
     L_HOLD_MASK,
-    L_HOLD_SPEED,
-    L_INNOV,
-    L_MISS_N,
-    L_PERIOD_NS,
-    L_QMAX,
-    L_QMIN,
     L_QRANGE,
-    L_RAMP_N,
-    L_REC_MARGIN,
-    L_SAT_N,
-    L_SETTLE_N,
     L_SILENT_N,
-    L_START_TOL,
-    L_STOP_MIN,
-    L_STUCK,
-    L_WATCHDOG_NS,
     L_WS,
     SafetyConfig,
     pack_limits,
+    recovery_step,
+    run_checks,
 )
 from rt_core.state import (
     BRAKE_ENGAGED_PHASE,
@@ -159,10 +111,6 @@ from rt_core.state import (
     D_CMD_ID,
     D_DQM,
     D_EFFORT,
-    D_EMF_IPREV,
-    D_EMF_NEG,
-    D_EMF_POS,
-    D_EMF_PREV,
     D_EST_INIT,
     D_EST_N,
     D_ESTOP_COUNT,
@@ -181,29 +129,18 @@ from rt_core.state import (
     D_FRESH_N,
     D_GAIN_FROM,
     D_GAIN_TO,
-    D_HB_ARMED,
-    D_HB_DEADLINE,
     D_HOLD,
     D_LAW,
-    D_LIFTED,
-    D_MISS_RUN,
     D_MODE,
-    D_QHI,
-    D_QLO,
     D_RAMP_K,
     D_RAMP_N,
-    D_RECOVERY,
     D_REF,
     D_REF_IDX,
     D_REF_SEL,
-    D_SAT_RUN,
     D_SEQ,
     D_SIZE,
     D_SLOT,
     D_STALE_RUN,
-    D_STILL_Q,
-    D_STILL_TRAVEL,
-    D_STOP_C,
     D_STOP_K,
     D_STOP_N,
     D_T,
@@ -213,7 +150,12 @@ from rt_core.state import (
     D_THERAPY,
     D_TRIP,
     D_Z,
+    disable_tail,
+    holding_fault,
+    torque_commanded,
+    torque_mode,
 )
+from rt_core.stop import plan_stop, stop_sample
 from rt_core.telemetry import (
     DEFAULT_SLOTS,
     T_DDQREF1,
@@ -265,120 +207,7 @@ from wire.state import (
     MODE_STOPPING,
 )
 
-# mailbox commands, acknowledgements and rejection reasons
-CMD_ENABLE, CMD_DISABLE, CMD_START, CMD_STOP, CMD_RESET, CMD_SET_GAINS, CMD_SET_CONTROLLER = range(1, 8)
-CMD_FREE_DRIVE_ON, CMD_FREE_DRIVE_OFF = 8, 9
-CMD_THERAPY = 10
-CMD_MODES = {  # where the cycle accepts each command (the protocol's expectation, enforced here)
-    CMD_ENABLE: (MODE_IDLE,), CMD_DISABLE: (MODE_ENABLED,), CMD_START: (MODE_ENABLED,),
-    CMD_STOP: (MODE_RUNNING, MODE_STOPPING), CMD_RESET: (MODE_FAULT, MODE_ESTOP),
-    CMD_SET_GAINS: (MODE_IDLE, MODE_ENABLED, MODE_RUNNING), CMD_SET_CONTROLLER: (MODE_IDLE, MODE_ENABLED),
-    CMD_FREE_DRIVE_ON: (MODE_ENABLED,), CMD_FREE_DRIVE_OFF: (MODE_FREE_DRIVE,),
-    CMD_THERAPY: (MODE_IDLE, MODE_ENABLED, MODE_RUNNING, MODE_STOPPING),
-}
-TORQUE_MODES = (MODE_ENABLED, MODE_RUNNING, MODE_STOPPING, MODE_FREE_DRIVE)  # torque commanded (also in a
-# holding FAULT and the tail of a disable)
-ACK_OK, ACK_INVALID_STATE, ACK_REJECTED = 1, 2, 3
-R_NONE = 0
-R_NOT_SETTLED = 1  # enable: the estimator has not seen settle_time of data yet
-R_PLANT_NOT_ALIVE = 2  # enable / reset: fewer than alive_cycles fresh samples since the plant was silent
-R_CAUSE_PERSISTS = 3  # reset: an always-on check (value = its code) still trips in this cycle
-R_JUST_LATCHED = 4  # reset: the fault was latched in the very cycle that took the reset
-R_LATE = 5  # reset of DEADLINE_MISSED: the loop is still missing its deadlines
-R_OUT_OF_LIMITS = 6  # enable: a joint is outside its soft limits
-R_MOVED = 7  # start: the robot moved away from where the task was planned
-R_BAD_TABLE = 8  # start: the staged table is empty or malformed
-_RESET_CLEARS = (1 << F_ESTIMATOR) | (1 << F_INNOVATION)  # reset restarts the filter: not a persisting cause
-
-@intrinsic
-def _fence(typingctx: Any) -> Any:
-    """A sequentially consistent fence: the mailbox arguments are read only after D_CMD, and the
-    acknowledgement fields are visible before D_ACK_ID (the compiler may not reorder across it)."""
-
-    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
-        builder.fence("seq_cst")
-        return context.get_dummy_value()
-
-    return types.void(), codegen
-
-
-# ------------------------------------------------------------------ smooth stop (free-end quartic)
-
-
-@njit
-def _peak_accel(a0: float, c3: float, c4: float, T: float) -> float:
-    """max |a(t)| on [0, T] of a(t) = a0 + 6 c3 t + 12 c4 t^2 (a(T) = 0 by construction)."""
-    peak = abs(a0)
-    if c4 != 0.0:
-        ts = -c3 / (4.0 * c4)
-        if 0.0 < ts < T:
-            peak = max(peak, abs(a0 + 6.0 * c3 * ts + 12.0 * c4 * ts * ts))
-    return peak
-
-
-@njit
-def _quartic(p0: float, v0: float, a0: float, T: float) -> tuple[float, float, float, float, float]:
-    """Coefficients of the minimum-jerk stop with a free end: p, v, a given at 0, v = a = 0 at T.
-
-    Minimising the integrated squared jerk with the end position free gives p^(5)(T) = 0, i.e. a
-    quartic: c0 = p0, c1 = v0, c2 = a0/2, c3 = -(2 a0/(3T) + v0/T^2), c4 = (v0 + a0 T/2)/(2 T^3).
-    From rest at a0 = 0 it travels v0 T/2 with peak deceleration 1.5 |v0| / T.
-    """
-    return (p0, v0, 0.5 * a0, -(2.0 * a0 / (3.0 * T) + v0 / (T * T)), (v0 + 0.5 * a0 * T) / (2.0 * T ** 3))
-
-
-@njit
-def plan_stop(D: np.ndarray, L: np.ndarray, p1: float, v1: float, a1: float, p2: float, v2: float,
-              a2: float) -> None:
-    """Plan a smooth stop of both joints from (p, v, a) to rest, one duration for both (the path keeps
-    its shape): the shortest whole number of periods, at least stop_min_time, whose peak deceleration
-    stays within stop_deceleration (or within the starting |a| if that is larger already)."""
-    dt = L[L_DT]
-    decel = L[L_DECEL]
-    T = max(L[L_STOP_MIN], 1.5 * max(abs(v1), abs(v2)) / decel, dt)
-    n = 1
-    for _ in range(200):
-        n = max(1, int(math.ceil(T / dt - 1e-9)))
-        Tn = n * dt
-        c1 = _quartic(p1, v1, a1, Tn)
-        c2 = _quartic(p2, v2, a2, Tn)
-        ok1 = _peak_accel(a1, c1[3], c1[4], Tn) <= max(decel, abs(a1)) * (1.0 + 1e-9)
-        ok2 = _peak_accel(a2, c2[3], c2[4], Tn) <= max(decel, abs(a2)) * (1.0 + 1e-9)
-        if ok1 and ok2:
-            break
-        T = Tn * 1.1
-    Tn = n * dt
-    for j in range(2):
-        c = _quartic(p1, v1, a1, Tn) if j == 0 else _quartic(p2, v2, a2, Tn)
-        for i in range(5):
-            D[D_STOP_C + 5 * j + i] = c[i]
-    D[D_STOP_N] = n
-    D[D_STOP_K] = 1
-
-
-@njit
-def stop_sample(D: np.ndarray, j: int, t: float) -> tuple[float, float, float]:
-    """Position, velocity and acceleration of joint j's planned stop at time t from its start."""
-    o = D_STOP_C + 5 * j
-    c0, c1, c2, c3, c4 = D[o], D[o + 1], D[o + 2], D[o + 3], D[o + 4]
-    p = c0 + t * (c1 + t * (c2 + t * (c3 + t * c4)))
-    v = c1 + t * (2.0 * c2 + t * (3.0 * c3 + t * 4.0 * c4))
-    a = 2.0 * c2 + t * (6.0 * c3 + t * 12.0 * c4)
-    return p, v, a
-
-
 # ------------------------------------------------------------------ pieces of the cycle
-
-
-@njit
-def _trip(D: np.ndarray, code: int, joint: int, value: float, limit: float) -> None:
-    """A check fired this cycle: mark its bit; the first one in evaluation order is recorded."""
-    if D[D_TRIP] == 0.0:
-        D[D_TRIP] = code
-        D[D_TRIP + 1] = joint
-        D[D_TRIP + 2] = value
-        D[D_TRIP + 3] = limit
-    D[D_TRIP + 4] = float(int(D[D_TRIP + 4]) | (1 << code))
 
 
 @njit
@@ -388,29 +217,6 @@ def _popcount(x: int) -> int:
         x &= x - 1
         n += 1
     return n
-
-
-@njit
-def _torque_mode(mode: int) -> bool:
-    return mode == MODE_ENABLED or mode == MODE_RUNNING or mode == MODE_STOPPING or mode == MODE_FREE_DRIVE
-
-
-@njit
-def _holding(D: np.ndarray, mode: int) -> bool:
-    """A latched fault of hold_faults: its smooth stop, then its end point, torque on."""
-    return mode == MODE_FAULT and D[D_FAULT_HOLD] != 0.0
-
-
-@njit
-def _disable_tail(D: np.ndarray, mode: int) -> bool:
-    """IDLE after `disable`, still holding with torque until the brakes have clamped."""
-    return mode == MODE_IDLE and D[D_BRAKE_KEEP] != 0.0
-
-
-@njit
-def _torque_on(D: np.ndarray, mode: int) -> bool:
-    """Torque is commanded in the torque modes, in a FAULT that holds and in the tail of a disable."""
-    return _torque_mode(mode) or _holding(D, mode) or _disable_tail(D, mode)
 
 
 @njit
@@ -534,7 +340,7 @@ def _free_drive_reference(D: np.ndarray, L: np.ndarray, K: np.ndarray, S: np.nda
 def _reference(D: np.ndarray, L: np.ndarray, K: np.ndarray, S: np.ndarray, ref: np.ndarray,
                mode: int) -> None:
     """The reference sample of this cycle into D_REF, by mode."""
-    if mode == MODE_ENABLED or _disable_tail(D, mode):
+    if mode == MODE_ENABLED or disable_tail(D, mode):
         _set_ref(D, D[D_HOLD], 0.0, 0.0, D[D_HOLD + 1], 0.0, 0.0)
     elif mode == MODE_FREE_DRIVE:
         _free_drive_reference(D, L, K, S)
@@ -542,7 +348,7 @@ def _reference(D: np.ndarray, L: np.ndarray, K: np.ndarray, S: np.ndarray, ref: 
         k = min(int(D[D_REF_IDX]), ref.shape[0] - 1)
         for c in range(REF_SIZE):
             D[D_REF + c] = ref[k, c]
-    elif mode == MODE_STOPPING or _holding(D, mode):
+    elif mode == MODE_STOPPING or holding_fault(D, mode):
         t = min(D[D_STOP_K], D[D_STOP_N]) * L[L_DT]
         p1, v1, a1 = stop_sample(D, 0, t)
         p2, v2, a2 = stop_sample(D, 1, t)
@@ -551,194 +357,6 @@ def _reference(D: np.ndarray, L: np.ndarray, K: np.ndarray, S: np.ndarray, ref: 
         _set_ref(D, p1, v1, a1, p2, v2, a2)
     else:  # torque off: irrelevant to the plant; the prediction keeps telemetry and errors meaningful
         _set_ref(D, S[S_X], 0.0, 0.0, S[S_X + 2], 0.0, 0.0)
-
-
-@njit
-def _stuck_travel(sens: np.ndarray, D: np.ndarray, L: np.ndarray, valid: bool, torque_on: bool) -> None:
-    """How far each joint's reference travelled since its reading last changed. A hall reading
-    changes at every count edge, so a tracking arm changes it within a few counts of reference
-    travel; a frozen sensor never does, and the filter would explain the missing motion as a growing
-    disturbance (innovation small) while the real arm runs away. Only fresh valid samples count
-    (silence has its own check); the travel restarts whenever the torque is off."""
-    for j in range(2):
-        z = sens[SENS_Q1 + j]
-        if not torque_on:
-            D[D_STILL_TRAVEL + j] = 0.0
-        elif valid and z == D[D_STILL_Q + j]:
-            D[D_STILL_TRAVEL + j] += abs(D[D_REF + 3 * j + 1]) * L[L_DT]
-        elif valid:
-            D[D_STILL_TRAVEL + j] = 0.0
-        if valid:
-            D[D_STILL_Q + j] = z
-
-
-@njit
-def _emf_mismatch(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, valid: bool,
-                  torque_on: bool) -> None:
-    """Accumulate how far the motor's back-EMF says the joint moved beyond what the estimate says.
-
-    Over one period of held voltage the R-L electrics integrate exactly to
-    ke N DIR mean(dq) = mean(v) - R mean(i) - L (i_end - i_start) / T, so a plant that reports the
-    period's mean voltage and current gives the joint speed without the position counts: a frozen
-    or slipping count stream shows as a speed difference while the arm moves, even when the reference
-    stands still (where SENSOR_STUCK has nothing to compare with). A two-sided CUSUM of the difference
-    beyond a tolerance, which grows with the current by the resistance's uncertainty (a hot winding),
-    turns it into a distance: the filter's lag under a patient's bursts is oscillatory and cancels,
-    a drift adds up. Off (sums at zero) when the plant reports no voltage, measures torque instead of
-    current, or the torque is off."""
-    fresh_current = (valid and sens[SENS_EFFORT_KIND] == EFFORT_CURRENT and math.isfinite(sens[SENS_EFFORT1])
-                     and math.isfinite(sens[SENS_EFFORT1 + 1]))
-    for j in range(2):
-        v = sens[SENS_VOLT1 + j]
-        im = sens[SENS_IMEAN1 + j]
-        i_end = sens[SENS_EFFORT1 + j]
-        usable = (torque_on and fresh_current and D[D_EMF_PREV] != 0.0 and math.isfinite(v)
-                  and math.isfinite(im))
-        if usable:
-            r = L[L_EMF_R + j]
-            speed = (v - r * im - L[L_EMF_IND + j] * (i_end - D[D_EMF_IPREV + j]) / L[L_DT]) / L[L_EMF_K + j]
-            diff = speed - out[O_DQHAT + j]
-            tol = L[L_EMF_TOL] + L[L_EMF_RUNC] * r * abs(im) / abs(L[L_EMF_K + j])
-            D[D_EMF_POS + j] = max(0.0, D[D_EMF_POS + j] + (diff - tol) * L[L_DT])
-            D[D_EMF_NEG + j] = max(0.0, D[D_EMF_NEG + j] + (-diff - tol) * L[L_DT])
-        elif not torque_on:
-            D[D_EMF_POS + j] = D[D_EMF_NEG + j] = 0.0
-        D[D_EMF_IPREV + j] = i_end
-    D[D_EMF_PREV] = 1.0 if fresh_current else 0.0
-
-
-@njit
-def _start_recovery(D: np.ndarray, L: np.ndarray, out: np.ndarray) -> None:
-    """Recovery mode: the joint bounds start at the soft limits widened to where the arm is plus the
-    margin, so that the arm may only move back towards the range."""
-    D[D_RECOVERY] = 1.0
-    for j in range(2):
-        q = out[O_QHAT + j]
-        D[D_QLO + j] = min(L[L_QMIN + j], q - L[L_REC_MARGIN])
-        D[D_QHI + j] = max(L[L_QMAX + j], q + L[L_REC_MARGIN])
-
-
-@njit
-def _recovery_step(D: np.ndarray, L: np.ndarray, out: np.ndarray, torque_on: bool) -> None:
-    """Ratchet the recovery bounds in behind the arm (never out again, never inside the soft limits);
-    recovery mode ends once both joints are inside their soft limits, or when the torque goes."""
-    if D[D_RECOVERY] == 0.0:
-        return
-    if not torque_on:
-        D[D_RECOVERY] = 0.0
-        return
-    inside = True
-    for j in range(2):
-        q = out[O_QHAT + j]
-        D[D_QLO + j] = max(D[D_QLO + j], min(L[L_QMIN + j], q - L[L_REC_MARGIN]))
-        D[D_QHI + j] = min(D[D_QHI + j], max(L[L_QMAX + j], q + L[L_REC_MARGIN]))
-        inside = inside and L[L_QMIN + j] <= q <= L[L_QMAX + j]
-    if inside:
-        D[D_RECOVERY] = 0.0
-
-
-@njit
-def _brake_check(sens: np.ndarray, D: np.ndarray, L: np.ndarray) -> None:
-    """PLANT_FAULT (value FAULT_BRAKE) when a plant that reports its brakes has not confirmed the
-    command of a release or engage within the timeout: a brake that stays clamped would fight the
-    motors, one that stays open would let the arm fall once the torque goes."""
-    phase = D[D_BRAKE_PHASE]
-    if (phase != BRAKE_RELEASING and phase != BRAKE_ENGAGING) or D[D_BRAKE_N] < L[L_BRAKE_TIMEOUT_N] or (
-            sens[SENS_FRESH] < 0.5):  # a silent plant has its own check
-        return
-    releasing = phase == BRAKE_RELEASING
-    want = BRAKE_RELEASED if releasing else BRAKE_ENGAGED
-    for j in range(2):
-        b = sens[SENS_BRAKE1 + j]
-        if L[L_BRAKE_FITTED + j] != 0.0 and math.isfinite(b) and b != want:
-            _trip(D, F_PLANT_FAULT, j + 1, FAULT_BRAKE, 1.0 if releasing else 0.0)
-
-
-@njit
-def _watchdog(D: np.ndarray, L: np.ndarray, torque_on: bool, period_ns: int) -> None:
-    """A time-based watchdog: the drives hold the last torque until the next exchange, so a gap between
-    two cycles beyond the bound (a frozen, starved or stopped process: whatever its length, one stall
-    counts once as a missed deadline) latches WATCHDOG in the first cycle after it."""
-    if torque_on and period_ns > L[L_WATCHDOG_NS]:
-        _trip(D, F_WATCHDOG, 0, period_ns * 1e-9, L[L_WATCHDOG_NS] * 1e-9)
-
-
-@njit
-def _checks(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, valid: bool, torque_on: bool,
-            t: float, late_ns: int, period_ns: int) -> None:
-    """Every safety check of this cycle, root causes first (see rt_core.safety)."""
-    for i in range(5):
-        D[D_TRIP + i] = 0.0
-    _watchdog(D, L, torque_on, period_ns)
-    sf = sens[SENS_FAULT]
-    if sf != 0.0:  # NaN included
-        _trip(D, F_PLANT_FAULT, 0, sf, 0.0)
-    for j in range(2):
-        st = sens[SENS_STATUS1 + j]
-        if math.isfinite(st) and (int(st) & STATUS_FAULT) != 0:
-            _trip(D, F_PLANT_FAULT, j + 1, st, 0.0)
-    if D[D_STALE_RUN] >= L[L_SILENT_N]:
-        _trip(D, F_PLANT_SILENT, 0, D[D_STALE_RUN], L[L_SILENT_N])
-    if sens[SENS_FRESH] > 0.5:
-        for j in range(2):
-            if not math.isfinite(sens[SENS_Q1 + j]):
-                _trip(D, F_SENSOR_INVALID, j + 1, sens[SENS_Q1 + j], 0.0)
-    if D[D_EST_INIT] != 0.0:
-        for j in range(2):
-            v = out[O_QHAT + j] + out[O_DQHAT + j] + out[O_DHAT + j] + out[O_TAU_RAW + j]
-            if not math.isfinite(v):
-                _trip(D, F_ESTIMATOR, j + 1, v, 0.0)
-        if valid:
-            for j in range(2):
-                if abs(out[O_INNOV + j]) > L[L_INNOV + j]:
-                    _trip(D, F_INNOVATION, j + 1, out[O_INNOV + j], L[L_INNOV + j])
-    _brake_check(sens, D, L)
-    if D[D_HB_ARMED] != 0.0 and t > D[D_HB_DEADLINE]:
-        D[D_HB_ARMED] = 0.0  # tripped once; a new heartbeat with deadman=arm re-arms it
-        _trip(D, F_HEARTBEAT, 0, t - D[D_HB_DEADLINE] + L[L_HB_TIMEOUT], L[L_HB_TIMEOUT])
-    if late_ns > L[L_PERIOD_NS]:
-        D[D_MISS_RUN] += 1.0
-    else:
-        D[D_MISS_RUN] = 0.0
-    _stuck_travel(sens, D, L, valid, torque_on)
-    _emf_mismatch(sens, D, L, out, valid, torque_on)
-    if not torque_on:
-        D[D_SAT_RUN] = D[D_SAT_RUN + 1] = 0.0
-        return
-    if D[D_MISS_RUN] >= L[L_MISS_N]:
-        _trip(D, F_DEADLINE, 0, D[D_MISS_RUN], L[L_MISS_N])
-    for j in range(2):
-        if D[D_STILL_TRAVEL + j] >= L[L_STUCK]:
-            _trip(D, F_SENSOR_STUCK, j + 1, D[D_STILL_TRAVEL + j], L[L_STUCK])
-    for j in range(2):
-        if D[D_EMF_POS + j] >= L[L_EMF_TRAVEL]:
-            _trip(D, F_SPEED_MISMATCH, j + 1, D[D_EMF_POS + j], L[L_EMF_TRAVEL])
-        elif D[D_EMF_NEG + j] >= L[L_EMF_TRAVEL]:
-            _trip(D, F_SPEED_MISMATCH, j + 1, -D[D_EMF_NEG + j], L[L_EMF_TRAVEL])
-    if D[D_LIFTED] == 0.0:
-        recovering = D[D_RECOVERY] != 0.0  # the bounds ratcheting in from where the arm was
-        for j in range(2):
-            q = out[O_QHAT + j]
-            lo = D[D_QLO + j] if recovering else L[L_QMIN + j]
-            hi = D[D_QHI + j] if recovering else L[L_QMAX + j]
-            if q < lo:
-                _trip(D, F_JOINT_LIMIT, j + 1, q, lo)
-            elif q > hi:
-                _trip(D, F_JOINT_LIMIT, j + 1, q, hi)
-    for j in range(2):
-        if abs(out[O_DQHAT + j]) > L[L_DQMAX + j]:
-            _trip(D, F_VELOCITY, j + 1, out[O_DQHAT + j], L[L_DQMAX + j])
-    for j in range(2):
-        e = D[D_REF + 3 * j] - out[O_QHAT + j]
-        if abs(e) > L[L_FOLLOW + j]:
-            _trip(D, F_FOLLOWING, j + 1, e, L[L_FOLLOW + j])
-    for j in range(2):
-        if out[O_SAT + j] > 0.5:
-            D[D_SAT_RUN + j] += 1.0
-        else:
-            D[D_SAT_RUN + j] = 0.0
-        if D[D_SAT_RUN + j] >= L[L_SAT_N]:
-            _trip(D, F_SATURATION, j + 1, D[D_SAT_RUN + j], L[L_SAT_N])
 
 
 @njit
@@ -760,7 +378,7 @@ def _latch(D: np.ndarray, L: np.ndarray, mode: int, seq: int) -> int:
     elif not holdable:
         D[D_FAULT_CAT1] = 1.0  # a Category 1 fault during a hold: the hold ends with the brakes
     if D[D_FAULT] == 0.0:
-        if stoppable and _torque_mode(mode):
+        if stoppable and torque_mode(mode):
             D[D_FAULT_HOLD] = 1.0
             D[D_FAULT_CAT1] = 0.0 if holdable else 1.0
             free = mode == MODE_FREE_DRIVE  # its reference acceleration is a damper's, not a path's
@@ -798,7 +416,7 @@ def _progress(D: np.ndarray, ref: np.ndarray, L: np.ndarray, mode: int) -> int:
             return MODE_ENABLED
         plan_stop(D, L, ref[last, 0], ref[last, 1], ref[last, 2], ref[last, 3], ref[last, 4], ref[last, 5])
         return MODE_STOPPING
-    if _holding(D, mode):
+    if holding_fault(D, mode):
         if D[D_STOP_K] < D[D_STOP_N]:
             D[D_STOP_K] += 1.0  # the hold's stop, then its end point for as long as the hold lasts
         return mode
@@ -815,26 +433,6 @@ def _progress(D: np.ndarray, ref: np.ndarray, L: np.ndarray, mode: int) -> int:
 
 
 @njit
-def _hold_here(D: np.ndarray, L: np.ndarray, out: np.ndarray) -> int:
-    """Hold where the estimate is (ENABLED), or, if it moves faster than hold_speed, stop smoothly
-    from its position and speed first (STOPPING): enable, and the end of free-drive."""
-    if max(abs(out[O_DQHAT]), abs(out[O_DQHAT + 1])) > L[L_HOLD_SPEED]:
-        plan_stop(D, L, out[O_QHAT], out[O_DQHAT], 0.0, out[O_QHAT + 1], out[O_DQHAT + 1], 0.0)
-        return MODE_STOPPING
-    D[D_HOLD] = out[O_QHAT]
-    D[D_HOLD + 1] = out[O_QHAT + 1]
-    return MODE_ENABLED
-
-
-@njit
-def _take_therapy(D: np.ndarray) -> None:
-    """The requested therapy mode and settings come into force; the law moves its assistance and
-    resistance towards the new mode's at the transfer rate (bumpless)."""
-    for i in range(4):
-        D[D_THERAPY + TW_MODE + i] = D[D_TH_REQ + i]
-
-
-@njit
 def _therapy(TH: np.ndarray, K: np.ndarray, S: np.ndarray, D: np.ndarray, mode: int) -> None:
     """The law reference D_LAW of this cycle: shaped by the therapy mode where the reference is a hold,
     a task or a stop (ENABLED, RUNNING, STOPPING); moving back to passive in a held fault's stop and
@@ -842,7 +440,7 @@ def _therapy(TH: np.ndarray, K: np.ndarray, S: np.ndarray, D: np.ndarray, mode: 
     own law, and with the torque off nothing is applied)."""
     W = D[D_THERAPY:D_THERAPY + TW_SIZE]
     shaped = mode == MODE_ENABLED or mode == MODE_RUNNING or mode == MODE_STOPPING
-    if shaped or _holding(D, mode) or _disable_tail(D, mode):
+    if shaped or holding_fault(D, mode) or disable_tail(D, mode):
         therapy_law_k(TH, W, K[K_MODEL:K_MODEL + P_SIZE], S[S_X:S_X + 8], D[D_REF:D_REF + REF_SIZE],
                       K[K_KIND] > 0.5, shaped, D[D_LAW:D_LAW + REF_SIZE])
         return
@@ -854,146 +452,12 @@ def _therapy(TH: np.ndarray, K: np.ndarray, S: np.ndarray, D: np.ndarray, mode: 
 
 
 @njit
-def _reject(D: np.ndarray, reason: int, joint: int, value: float, limit: float) -> int:
-    D[D_ACK_REASON] = reason
-    D[D_ACK_JOINT] = joint
-    D[D_ACK_VALUE] = value
-    D[D_ACK_LIMIT] = limit
-    return ACK_REJECTED
-
-
-@njit
-def _lowest_bit(x: int) -> int:
-    code = 0
-    while x and not (x >> code) & 1:
-        code += 1
-    return code
-
-
-@njit
-def _command(cmd: int, K: np.ndarray, S0: np.ndarray, out: np.ndarray, staged: np.ndarray,
-             staged_serial: float, D: np.ndarray, L: np.ndarray, K_staged: np.ndarray, S0_staged: np.ndarray,
-             mode: int, seq: int) -> tuple[int, int]:
-    """Take one mailbox command at the cycle boundary. Returns (ack code or 0 = leave it pending,
-    new mode). Mode checks and the change happen here, atomically."""
-    D[D_ACK_REASON] = R_NONE
-    D[D_ACK_JOINT] = D[D_ACK_VALUE] = D[D_ACK_LIMIT] = 0.0
-    if cmd == CMD_ENABLE:
-        if mode != MODE_IDLE:
-            return ACK_INVALID_STATE, mode
-        if D[D_EST_INIT] == 0.0 or D[D_EST_N] < L[L_SETTLE_N]:
-            return _reject(D, R_NOT_SETTLED, 0, D[D_EST_N], L[L_SETTLE_N]), mode
-        if D[D_FRESH_N] < L[L_ALIVE_N]:
-            return _reject(D, R_PLANT_NOT_ALIVE, 0, D[D_FRESH_N], L[L_ALIVE_N]), mode
-        outside = False
-        for j in range(2):
-            q = out[O_QHAT + j]
-            if q < L[L_QMIN + j] or q > L[L_QMAX + j]:
-                if D[D_CMD_ARG] == 0.0:  # not asked for recovery mode
-                    lim = L[L_QMIN + j] if q < L[L_QMIN + j] else L[L_QMAX + j]
-                    return _reject(D, R_OUT_OF_LIMITS, j + 1, q, lim), mode
-                outside = True
-        if outside:
-            _start_recovery(D, L, out)
-        return ACK_OK, _hold_here(D, L, out)
-    if cmd == CMD_THERAPY:
-        if not (mode == MODE_IDLE or mode == MODE_ENABLED or mode == MODE_RUNNING or mode == MODE_STOPPING):
-            return ACK_INVALID_STATE, mode
-        _take_therapy(D)
-        return ACK_OK, mode
-    if cmd == CMD_FREE_DRIVE_ON:
-        if mode != MODE_ENABLED:
-            return ACK_INVALID_STATE, mode
-        return ACK_OK, MODE_FREE_DRIVE
-    if cmd == CMD_FREE_DRIVE_OFF:
-        if mode != MODE_FREE_DRIVE:
-            return ACK_INVALID_STATE, mode
-        return ACK_OK, _hold_here(D, L, out)
-    if cmd == CMD_DISABLE:
-        if mode != MODE_ENABLED:
-            return ACK_INVALID_STATE, mode
-        D[D_LIFTED] = 0.0
-        D[D_BRAKE_KEEP] = 1.0  # hold with torque until the brakes clamp (_brake_step ends it)
-        return ACK_OK, MODE_IDLE
-    if cmd == CMD_START:
-        if mode != MODE_ENABLED:
-            return ACK_INVALID_STATE, mode
-        if D[D_CMD_ARG] != staged_serial or D[D_BRAKE_PHASE] != BRAKE_RELEASED_PHASE:
-            return 0, mode  # the caller has not handed this cycle the staged table yet, or the brakes
-            # are still opening after enable: the command waits in the mailbox (within ack_timeout_s)
-        if staged.shape[0] < 1 or staged.shape[1] != REF_SIZE:
-            return _reject(D, R_BAD_TABLE, 0, staged.shape[0], 0.0), mode
-        for j in range(2):
-            d = staged[0, 3 * j] - out[O_QHAT + j]
-            if not abs(d) <= L[L_START_TOL]:
-                return _reject(D, R_MOVED, j + 1, d, L[L_START_TOL]), mode
-        D[D_REF_SEL] = 1.0
-        D[D_REF_IDX] = 0.0
-        D[D_TASK] = 1.0
-        D[D_LIFTED] = 1.0 if D[D_CMD_ARG + 1] != 0.0 else 0.0
-        if D[D_TH_REQ_SET] != 0.0:  # the task's own therapy mode
-            _take_therapy(D)
-        return ACK_OK, MODE_RUNNING
-    if cmd == CMD_STOP:
-        if mode == MODE_STOPPING:
-            return ACK_OK, mode
-        if mode != MODE_RUNNING:
-            return ACK_INVALID_STATE, mode
-        plan_stop(D, L, D[D_REF], D[D_REF + 1], D[D_REF + 2], D[D_REF + 3], D[D_REF + 4], D[D_REF + 5])
-        return ACK_OK, MODE_STOPPING
-    if cmd == CMD_RESET:
-        if mode != MODE_FAULT and mode != MODE_ESTOP:
-            return ACK_INVALID_STATE, mode
-        if D[D_FAULT] != 0.0 and D[D_FAULT_SEQ] == seq:
-            return _reject(D, R_JUST_LATCHED, int(D[D_FAULT_JOINT]), D[D_FAULT], 0.0), mode
-        persisting = int(D[D_ACTIVE]) & ~_RESET_CLEARS
-        if persisting:
-            return _reject(D, R_CAUSE_PERSISTS, 0, _lowest_bit(persisting), 0.0), mode
-        if D[D_FRESH_N] < L[L_ALIVE_N]:
-            return _reject(D, R_PLANT_NOT_ALIVE, 0, D[D_FRESH_N], L[L_ALIVE_N]), mode
-        if D[D_FAULT] == F_DEADLINE and D[D_MISS_RUN] > 0.0:
-            return _reject(D, R_LATE, 0, D[D_MISS_RUN], 0.0), mode
-        for i in range(D_FAULT, D_FAULTS_TOTAL):  # the fault record and edge detector
-            D[i] = 0.0
-        D[D_TASK] = D[D_LIFTED] = 0.0
-        D[D_SAT_RUN] = D[D_SAT_RUN + 1] = 0.0
-        D[D_FAULT_CAT1] = 0.0
-        if D[D_FAULT_HOLD] != 0.0:  # keep holding: finish the stop, then ENABLED at its end point
-            D[D_FAULT_HOLD] = 0.0  # (a held fault never doubts the estimate: the filter runs on)
-            return ACK_OK, MODE_STOPPING
-        D[D_EST_INIT] = 0.0  # the filter restarts from the next fresh measurement
-        return ACK_OK, MODE_IDLE
-    if cmd == CMD_SET_GAINS or cmd == CMD_SET_CONTROLLER:
-        allowed = mode == MODE_IDLE or mode == MODE_ENABLED or (cmd == CMD_SET_GAINS and mode == MODE_RUNNING)
-        if not allowed:
-            return ACK_INVALID_STATE, mode
-        for i in range(2):  # ramp from the gains in force now to the staged ones
-            D[D_GAIN_FROM + i] = K[K_KP + i]
-            D[D_GAIN_FROM + 2 + i] = K[K_KD + i]
-            D[D_GAIN_TO + i] = K_staged[K_KP + i]
-            D[D_GAIN_TO + 2 + i] = K_staged[K_KD + i]
-        for i in range(K.shape[0]):
-            if i != K_KP and i != K_KP + 1 and i != K_KD and i != K_KD + 1:
-                K[i] = K_staged[i]
-        for i in range(S0.shape[0]):
-            S0[i] = S0_staged[i]
-        D[D_RAMP_K] = 0.0
-        D[D_RAMP_N] = L[L_RAMP_N] if _torque_mode(mode) else 0.0
-        if D[D_RAMP_N] == 0.0:
-            for i in range(2):
-                K[K_KP + i] = D[D_GAIN_TO + i]
-                K[K_KD + i] = D[D_GAIN_TO + 2 + i]
-        return ACK_OK, mode
-    return ACK_INVALID_STATE, mode
-
-
-@njit
 def _release_wanted(D: np.ndarray, mode: int) -> bool:
     """The brakes may be open while the drives hold torque: the torque modes, and a held fault until
     its Category 1 stop has come to rest."""
-    if _torque_mode(mode):
+    if torque_mode(mode):
         return True
-    return _holding(D, mode) and not (D[D_FAULT_CAT1] != 0.0 and D[D_STOP_K] >= D[D_STOP_N])
+    return holding_fault(D, mode) and not (D[D_FAULT_CAT1] != 0.0 and D[D_STOP_K] >= D[D_STOP_N])
 
 
 @njit
@@ -1043,7 +507,7 @@ def _brake_step(sens: np.ndarray, D: np.ndarray, L: np.ndarray, mode: int) -> No
                                L[L_BRAKE_ENG_N])
         if phase == BRAKE_ENGAGED_PHASE:  # clamped: the torque that waited for it goes now
             D[D_BRAKE_KEEP] = 0.0
-            if _holding(D, mode) and D[D_FAULT_CAT1] != 0.0:
+            if holding_fault(D, mode) and D[D_FAULT_CAT1] != 0.0:
                 D[D_FAULT_HOLD] = 0.0
     D[D_BRAKE_PHASE] = phase
 
@@ -1109,7 +573,7 @@ def rt_cycle(sens: np.ndarray, K: np.ndarray, S: np.ndarray, S0: np.ndarray, out
     telemetry ring."""
     seq = int(D[D_SEQ])
     mode = int(D[D_MODE])
-    torque_on = _torque_on(D, mode)
+    torque_on = torque_commanded(D, mode)
     valid = _sense(sens, S, S0, D, L)
     _ramp_gains(K, D)
     _reference(D, L, K, S, ref, mode)
@@ -1117,20 +581,20 @@ def rt_cycle(sens: np.ndarray, K: np.ndarray, S: np.ndarray, S0: np.ndarray, out
     control_step(K, S, D[D_Z:D_Z + Z_SIZE], D[D_DQM:D_DQM + 2], D[D_LAW:D_LAW + REF_SIZE], torque_on, out)
     effort_step_k(E, S, out, D[D_EFFORT:D_EFFORT + W_SIZE], row[T_TAUP1:T_TAUP1 + EF_SIZE],
                   D[D_EST_INIT] != 0.0)
-    _recovery_step(D, L, out, torque_on)
-    _checks(sens, D, L, out, valid, torque_on, t, late_ns, period_ns)
+    recovery_step(D, L, out, torque_on)
+    run_checks(sens, D, L, out, valid, torque_on, t, late_ns, period_ns)
     mode = _latch(D, L, mode, seq)
     mode = _progress(D, ref, L, mode)
     cmd = int(D[D_CMD])
     if cmd != 0:
-        _fence()
-        ack, mode = _command(cmd, K, S0, out, staged, staged_serial, D, L, K_staged, S0_staged, mode, seq)
+        fence()
+        ack, mode = take_command(cmd, K, S0, out, staged, staged_serial, D, L, K_staged, S0_staged, mode, seq)
         if ack != 0 and cmd == CMD_START:
             D[D_TH_REQ_SET] = 0.0  # a request rides on one start only
         if ack != 0:
             D[D_ACK_CODE] = ack
             D[D_ACK_SEQ] = seq
-            _fence()
+            fence()
             D[D_ACK_ID] = D[D_CMD_ID]
             D[D_CMD] = 0.0
     if D[D_ESTOP_REQ] != 0.0:  # last: an e-stop wins over anything a command did in this cycle
@@ -1141,9 +605,9 @@ def rt_cycle(sens: np.ndarray, K: np.ndarray, S: np.ndarray, S0: np.ndarray, out
         D[D_FAULT_HOLD] = 0.0  # an e-stop is always Category 0, a hold included
         mode = MODE_ESTOP
     _brake_step(sens, D, L, mode)
-    if not torque_on and _torque_on(D, mode):
+    if not torque_on and torque_commanded(D, mode):
         _torque_onset(S)
-    on = torque_on and _torque_on(D, mode)
+    on = torque_on and torque_commanded(D, mode)
     tau[0] = out[O_TAU] if on else 0.0
     tau[1] = out[O_TAU + 1] if on else 0.0
     phase = D[D_BRAKE_PHASE]  # the release goes out with the torque, never before it
@@ -1168,23 +632,6 @@ def new_daemon_state(therapy: TherapyConfig | None = None) -> np.ndarray:
     D[D_DQM:D_DQM + 2] = math.nan
     D[D_THERAPY:D_THERAPY + TW_SIZE] = new_therapy_state(therapy or TherapyConfig())
     return D
-
-
-@dataclass(frozen=True)
-class Ack:
-    """What the cycle answered to one mailbox command."""
-
-    code: int  # ACK_*
-    reason: int  # R_*
-    joint: int
-    value: float
-    limit: float
-    seq: int  # cycle that took it
-    mode: int  # mode right after that cycle
-
-    @property
-    def ok(self) -> bool:
-        return self.code == ACK_OK
 
 
 class RtBuffers:

@@ -22,8 +22,49 @@ from typing import Any
 
 import numpy as np
 
-from model.params import ItbotParams
-from rt_core.plant import FAULT_BRAKE
+from model.jit import njit
+from model.params import ItbotParams, bounded_field, check_field
+from rt_core.control import O_DHAT, O_DQHAT, O_INNOV, O_QHAT, O_SAT, O_TAU_RAW
+from rt_core.plant import (
+    BRAKE_ENGAGED,
+    BRAKE_RELEASED,
+    EFFORT_CURRENT,
+    FAULT_BRAKE,
+    SENS_BRAKE1,
+    SENS_EFFORT1,
+    SENS_EFFORT_KIND,
+    SENS_FAULT,
+    SENS_FRESH,
+    SENS_IMEAN1,
+    SENS_Q1,
+    SENS_STATUS1,
+    SENS_VOLT1,
+    STATUS_FAULT,
+)
+from rt_core.state import (
+    BRAKE_ENGAGING,
+    BRAKE_RELEASING,
+    D_BRAKE_N,
+    D_BRAKE_PHASE,
+    D_EMF_IPREV,
+    D_EMF_NEG,
+    D_EMF_POS,
+    D_EMF_PREV,
+    D_EST_INIT,
+    D_HB_ARMED,
+    D_HB_DEADLINE,
+    D_LIFTED,
+    D_MISS_RUN,
+    D_QHI,
+    D_QLO,
+    D_RECOVERY,
+    D_REF,
+    D_SAT_RUN,
+    D_STALE_RUN,
+    D_STILL_Q,
+    D_STILL_TRAVEL,
+    D_TRIP,
+)
 from rt_core.trajectory import START_TOL
 from wire.layout import Field, Layout
 
@@ -206,10 +247,7 @@ class SafetyConfigError(ValueError):
     """A safety configuration that cannot be used; the message names the field, value and rule."""
 
 
-def _f(default: Any, unit: str, lo: float, hi: float, doc: str, integer: bool = False,
-       lo_open: bool = False) -> Any:
-    return field(default=default, metadata={"unit": unit, "lo": lo, "hi": hi, "doc": doc, "integer": integer,
-                                            "lo_open": lo_open})
+_f = bounded_field  # the [safety] table below: default, unit, lo, hi, meaning
 
 
 def _check_flag(key: str) -> Any:
@@ -308,20 +346,10 @@ class SafetyConfig:
             if "check" in m:  # a field that is not a bounded number validates (and normalises) itself
                 object.__setattr__(self, f.name, m["check"](value))
                 continue
-            where = f"[safety] {f.name} = {value!r}"
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise SafetyConfigError(f"{where}: must be a number ({m['unit']})")
-            if m["integer"]:
-                if isinstance(value, float) and not value.is_integer():
-                    raise SafetyConfigError(f"{where}: must be a whole number of {m['unit']}")
-                object.__setattr__(self, f.name, int(value))
-            else:
-                object.__setattr__(self, f.name, float(value))
-            value = getattr(self, f.name)
-            low_ok = value > m["lo"] if m["lo_open"] else value >= m["lo"]
-            if not (math.isfinite(value) and low_ok and value <= m["hi"]):
-                bracket = "(" if m["lo_open"] else "["
-                raise SafetyConfigError(f"{where}: must be in {bracket}{m['lo']:g}, {m['hi']:g}] {m['unit']}")
+            try:
+                object.__setattr__(self, f.name, check_field(f"[safety] {f.name}", value, m))
+            except ValueError as exc:
+                raise SafetyConfigError(str(exc)) from None
 
     @classmethod
     def from_mapping(cls, values: dict[str, Any]) -> SafetyConfig:
@@ -456,3 +484,205 @@ def fault_message(code: int, joint: int, value: float, limit: float) -> str:
     else:
         detail = f"{j}value {value} limit {limit}"
     return f"{name}: {detail}"
+
+
+# ------------------------------------------------------------------ the checks the cycle runs (compiled)
+
+
+@njit
+def _trip(D: np.ndarray, code: int, joint: int, value: float, limit: float) -> None:
+    """A check fired this cycle: mark its bit; the first one in evaluation order is recorded."""
+    if D[D_TRIP] == 0.0:
+        D[D_TRIP] = code
+        D[D_TRIP + 1] = joint
+        D[D_TRIP + 2] = value
+        D[D_TRIP + 3] = limit
+    D[D_TRIP + 4] = float(int(D[D_TRIP + 4]) | (1 << code))
+
+
+@njit
+def _stuck_travel(sens: np.ndarray, D: np.ndarray, L: np.ndarray, valid: bool, torque_on: bool) -> None:
+    """How far each joint's reference travelled since its reading last changed. A hall reading
+    changes at every count edge, so a tracking arm changes it within a few counts of reference
+    travel; a frozen sensor never does, and the filter would explain the missing motion as a growing
+    disturbance (innovation small) while the real arm runs away. Only fresh valid samples count
+    (silence has its own check); the travel restarts whenever the torque is off."""
+    for j in range(2):
+        z = sens[SENS_Q1 + j]
+        if not torque_on:
+            D[D_STILL_TRAVEL + j] = 0.0
+        elif valid and z == D[D_STILL_Q + j]:
+            D[D_STILL_TRAVEL + j] += abs(D[D_REF + 3 * j + 1]) * L[L_DT]
+        elif valid:
+            D[D_STILL_TRAVEL + j] = 0.0
+        if valid:
+            D[D_STILL_Q + j] = z
+
+
+@njit
+def _emf_mismatch(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, valid: bool,
+                  torque_on: bool) -> None:
+    """Accumulate how far the motor's back-EMF says the joint moved beyond what the estimate says.
+
+    Over one period of held voltage the R-L electrics integrate exactly to
+    ke N DIR mean(dq) = mean(v) - R mean(i) - L (i_end - i_start) / T, so a plant that reports the
+    period's mean voltage and current gives the joint speed without the position counts: a frozen
+    or slipping count stream shows as a speed difference while the arm moves, even when the reference
+    stands still (where SENSOR_STUCK has nothing to compare with). A two-sided CUSUM of the difference
+    beyond a tolerance, which grows with the current by the resistance's uncertainty (a hot winding),
+    turns it into a distance: the filter's lag under a patient's bursts is oscillatory and cancels,
+    a drift adds up. Off (sums at zero) when the plant reports no voltage, measures torque instead of
+    current, or the torque is off."""
+    fresh_current = (valid and sens[SENS_EFFORT_KIND] == EFFORT_CURRENT and math.isfinite(sens[SENS_EFFORT1])
+                     and math.isfinite(sens[SENS_EFFORT1 + 1]))
+    for j in range(2):
+        v = sens[SENS_VOLT1 + j]
+        im = sens[SENS_IMEAN1 + j]
+        i_end = sens[SENS_EFFORT1 + j]
+        usable = (torque_on and fresh_current and D[D_EMF_PREV] != 0.0 and math.isfinite(v)
+                  and math.isfinite(im))
+        if usable:
+            r = L[L_EMF_R + j]
+            speed = (v - r * im - L[L_EMF_IND + j] * (i_end - D[D_EMF_IPREV + j]) / L[L_DT]) / L[L_EMF_K + j]
+            diff = speed - out[O_DQHAT + j]
+            tol = L[L_EMF_TOL] + L[L_EMF_RUNC] * r * abs(im) / abs(L[L_EMF_K + j])
+            D[D_EMF_POS + j] = max(0.0, D[D_EMF_POS + j] + (diff - tol) * L[L_DT])
+            D[D_EMF_NEG + j] = max(0.0, D[D_EMF_NEG + j] + (-diff - tol) * L[L_DT])
+        elif not torque_on:
+            D[D_EMF_POS + j] = D[D_EMF_NEG + j] = 0.0
+        D[D_EMF_IPREV + j] = i_end
+    D[D_EMF_PREV] = 1.0 if fresh_current else 0.0
+
+
+@njit
+def start_recovery(D: np.ndarray, L: np.ndarray, out: np.ndarray) -> None:
+    """Recovery mode: the joint bounds start at the soft limits widened to where the arm is plus the
+    margin, so that the arm may only move back towards the range."""
+    D[D_RECOVERY] = 1.0
+    for j in range(2):
+        q = out[O_QHAT + j]
+        D[D_QLO + j] = min(L[L_QMIN + j], q - L[L_REC_MARGIN])
+        D[D_QHI + j] = max(L[L_QMAX + j], q + L[L_REC_MARGIN])
+
+
+@njit
+def recovery_step(D: np.ndarray, L: np.ndarray, out: np.ndarray, torque_on: bool) -> None:
+    """Ratchet the recovery bounds in behind the arm (never out again, never inside the soft limits);
+    recovery mode ends once both joints are inside their soft limits, or when the torque goes."""
+    if D[D_RECOVERY] == 0.0:
+        return
+    if not torque_on:
+        D[D_RECOVERY] = 0.0
+        return
+    inside = True
+    for j in range(2):
+        q = out[O_QHAT + j]
+        D[D_QLO + j] = max(D[D_QLO + j], min(L[L_QMIN + j], q - L[L_REC_MARGIN]))
+        D[D_QHI + j] = min(D[D_QHI + j], max(L[L_QMAX + j], q + L[L_REC_MARGIN]))
+        inside = inside and L[L_QMIN + j] <= q <= L[L_QMAX + j]
+    if inside:
+        D[D_RECOVERY] = 0.0
+
+
+@njit
+def _brake_check(sens: np.ndarray, D: np.ndarray, L: np.ndarray) -> None:
+    """PLANT_FAULT (value FAULT_BRAKE) when a plant that reports its brakes has not confirmed the
+    command of a release or engage within the timeout: a brake that stays clamped would fight the
+    motors, one that stays open would let the arm fall once the torque goes."""
+    phase = D[D_BRAKE_PHASE]
+    if (phase != BRAKE_RELEASING and phase != BRAKE_ENGAGING) or D[D_BRAKE_N] < L[L_BRAKE_TIMEOUT_N] or (
+            sens[SENS_FRESH] < 0.5):  # a silent plant has its own check
+        return
+    releasing = phase == BRAKE_RELEASING
+    want = BRAKE_RELEASED if releasing else BRAKE_ENGAGED
+    for j in range(2):
+        b = sens[SENS_BRAKE1 + j]
+        if L[L_BRAKE_FITTED + j] != 0.0 and math.isfinite(b) and b != want:
+            _trip(D, F_PLANT_FAULT, j + 1, FAULT_BRAKE, 1.0 if releasing else 0.0)
+
+
+@njit
+def _watchdog(D: np.ndarray, L: np.ndarray, torque_on: bool, period_ns: int) -> None:
+    """A time-based watchdog: the drives hold the last torque until the next exchange, so a gap between
+    two cycles beyond the bound (a frozen, starved or stopped process: whatever its length, one stall
+    counts once as a missed deadline) latches WATCHDOG in the first cycle after it."""
+    if torque_on and period_ns > L[L_WATCHDOG_NS]:
+        _trip(D, F_WATCHDOG, 0, period_ns * 1e-9, L[L_WATCHDOG_NS] * 1e-9)
+
+
+@njit
+def run_checks(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, valid: bool, torque_on: bool,
+            t: float, late_ns: int, period_ns: int) -> None:
+    """Every safety check of this cycle, root causes first (see rt_core.safety)."""
+    for i in range(5):
+        D[D_TRIP + i] = 0.0
+    _watchdog(D, L, torque_on, period_ns)
+    sf = sens[SENS_FAULT]
+    if sf != 0.0:  # NaN included
+        _trip(D, F_PLANT_FAULT, 0, sf, 0.0)
+    for j in range(2):
+        st = sens[SENS_STATUS1 + j]
+        if math.isfinite(st) and (int(st) & STATUS_FAULT) != 0:
+            _trip(D, F_PLANT_FAULT, j + 1, st, 0.0)
+    if D[D_STALE_RUN] >= L[L_SILENT_N]:
+        _trip(D, F_PLANT_SILENT, 0, D[D_STALE_RUN], L[L_SILENT_N])
+    if sens[SENS_FRESH] > 0.5:
+        for j in range(2):
+            if not math.isfinite(sens[SENS_Q1 + j]):
+                _trip(D, F_SENSOR_INVALID, j + 1, sens[SENS_Q1 + j], 0.0)
+    if D[D_EST_INIT] != 0.0:
+        for j in range(2):
+            v = out[O_QHAT + j] + out[O_DQHAT + j] + out[O_DHAT + j] + out[O_TAU_RAW + j]
+            if not math.isfinite(v):
+                _trip(D, F_ESTIMATOR, j + 1, v, 0.0)
+        if valid:
+            for j in range(2):
+                if abs(out[O_INNOV + j]) > L[L_INNOV + j]:
+                    _trip(D, F_INNOVATION, j + 1, out[O_INNOV + j], L[L_INNOV + j])
+    _brake_check(sens, D, L)
+    if D[D_HB_ARMED] != 0.0 and t > D[D_HB_DEADLINE]:
+        D[D_HB_ARMED] = 0.0  # tripped once; a new heartbeat with deadman=arm re-arms it
+        _trip(D, F_HEARTBEAT, 0, t - D[D_HB_DEADLINE] + L[L_HB_TIMEOUT], L[L_HB_TIMEOUT])
+    if late_ns > L[L_PERIOD_NS]:
+        D[D_MISS_RUN] += 1.0
+    else:
+        D[D_MISS_RUN] = 0.0
+    _stuck_travel(sens, D, L, valid, torque_on)
+    _emf_mismatch(sens, D, L, out, valid, torque_on)
+    if not torque_on:
+        D[D_SAT_RUN] = D[D_SAT_RUN + 1] = 0.0
+        return
+    if D[D_MISS_RUN] >= L[L_MISS_N]:
+        _trip(D, F_DEADLINE, 0, D[D_MISS_RUN], L[L_MISS_N])
+    for j in range(2):
+        if D[D_STILL_TRAVEL + j] >= L[L_STUCK]:
+            _trip(D, F_SENSOR_STUCK, j + 1, D[D_STILL_TRAVEL + j], L[L_STUCK])
+    for j in range(2):
+        if D[D_EMF_POS + j] >= L[L_EMF_TRAVEL]:
+            _trip(D, F_SPEED_MISMATCH, j + 1, D[D_EMF_POS + j], L[L_EMF_TRAVEL])
+        elif D[D_EMF_NEG + j] >= L[L_EMF_TRAVEL]:
+            _trip(D, F_SPEED_MISMATCH, j + 1, -D[D_EMF_NEG + j], L[L_EMF_TRAVEL])
+    if D[D_LIFTED] == 0.0:
+        recovering = D[D_RECOVERY] != 0.0  # the bounds ratcheting in from where the arm was
+        for j in range(2):
+            q = out[O_QHAT + j]
+            lo = D[D_QLO + j] if recovering else L[L_QMIN + j]
+            hi = D[D_QHI + j] if recovering else L[L_QMAX + j]
+            if q < lo:
+                _trip(D, F_JOINT_LIMIT, j + 1, q, lo)
+            elif q > hi:
+                _trip(D, F_JOINT_LIMIT, j + 1, q, hi)
+    for j in range(2):
+        if abs(out[O_DQHAT + j]) > L[L_DQMAX + j]:
+            _trip(D, F_VELOCITY, j + 1, out[O_DQHAT + j], L[L_DQMAX + j])
+    for j in range(2):
+        e = D[D_REF + 3 * j] - out[O_QHAT + j]
+        if abs(e) > L[L_FOLLOW + j]:
+            _trip(D, F_FOLLOWING, j + 1, e, L[L_FOLLOW + j])
+    for j in range(2):
+        if out[O_SAT + j] > 0.5:
+            D[D_SAT_RUN + j] += 1.0
+        else:
+            D[D_SAT_RUN + j] = 0.0
+        if D[D_SAT_RUN + j] >= L[L_SAT_N]:
+            _trip(D, F_SATURATION, j + 1, D[D_SAT_RUN + j], L[L_SAT_N])

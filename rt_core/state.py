@@ -9,11 +9,15 @@ described in `rt_core.mailbox`; docs/STATE_MACHINE.md describes the modes and fa
 
 from __future__ import annotations
 
+import numpy as np
+
+from model.jit import njit
 from rt_core.control import Z_SIZE
 from rt_core.effort import W_SIZE
 from rt_core.therapy import TW_SIZE
 from rt_core.trajectory import REF_SIZE
 from wire.layout import Field, Layout
+from wire.state import MODE_ENABLED, MODE_FAULT, MODE_FREE_DRIVE, MODE_IDLE, MODE_RUNNING, MODE_STOPPING
 
 DAEMON_STATE = Layout("daemon state D", (
     Field("mode", 1, "-", "protocol MODE_* code"),
@@ -178,3 +182,30 @@ D_SIZE = DAEMON_STATE.size
 # the torque is dropped (except Category 0 stops, which drop it at once and let the brakes catch up)
 BRAKE_ENGAGED_PHASE, BRAKE_RELEASING, BRAKE_RELEASED_PHASE, BRAKE_ENGAGING = range(4)
 BRAKE_PHASE_NAMES = ("engaged", "releasing", "released", "engaging")
+
+# ------------------------------------------------------------------ what the state says about the torque
+TORQUE_MODES = (MODE_ENABLED, MODE_RUNNING, MODE_STOPPING, MODE_FREE_DRIVE)  # torque commanded (also in a
+# holding FAULT and the tail of a disable)
+
+
+@njit
+def torque_mode(mode: int) -> bool:
+    return mode == MODE_ENABLED or mode == MODE_RUNNING or mode == MODE_STOPPING or mode == MODE_FREE_DRIVE
+
+
+@njit
+def holding_fault(D: np.ndarray, mode: int) -> bool:
+    """A latched fault of hold_faults: its smooth stop, then its end point, torque on."""
+    return mode == MODE_FAULT and D[D_FAULT_HOLD] != 0.0
+
+
+@njit
+def disable_tail(D: np.ndarray, mode: int) -> bool:
+    """IDLE after `disable`, still holding with torque until the brakes have clamped."""
+    return mode == MODE_IDLE and D[D_BRAKE_KEEP] != 0.0
+
+
+@njit
+def torque_commanded(D: np.ndarray, mode: int) -> bool:
+    """Torque is commanded in the torque modes, in a FAULT that holds and in the tail of a disable."""
+    return torque_mode(mode) or holding_fault(D, mode) or disable_tail(D, mode)

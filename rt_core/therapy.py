@@ -43,14 +43,14 @@ resistive: r = 1) by at most dt / transfer_time per cycle, never in a step.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
 
 from model.arm import fk_k, jacobian_k, mass_k, solve_mass_k
 from model.jit import njit
-from model.params import ItbotParams
+from model.params import ItbotParams, bounded_field, check_bounded
 
 THERAPY_MODES = ("passive", "assist", "resistive")
 """Mode names by code (`TH_PASSIVE` ...). Free-drive ("free" at the HMI) is the daemon's FREE_DRIVE
@@ -84,10 +84,8 @@ TW_SIZE = 7
 
 
 def _bounded(default: float, unit: str, lo: float, hi: float, source: str) -> Any:
-    """A dataclass field with its unit, source (as `model.params.param_field`) and the range
-    [lo, hi] a configuration may set."""
-    return field(default=default, metadata={"unit": unit, "source": f"{source}; allowed {lo:g}-{hi:g} {unit}",
-                                            "lo": lo, "hi": hi})
+    """`model.params.bounded_field`, its source naming the range [lo, hi] a configuration may set."""
+    return bounded_field(default, unit, lo, hi, f"{source}; allowed {lo:g}-{hi:g} {unit}")
 
 
 @dataclass(frozen=True)
@@ -160,12 +158,7 @@ _UNITS = {"damping": "N*s/m", "force": "N"}
 
 def check_setting(name: str, value: Any, lo: float, hi: float, unit: str, bound_name: str = "") -> float:
     """`value` as a float, or ValueError naming the setting, the value and the allowed range."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"therapy {name} = {value!r}: must be a finite number ({unit})")
-    if not lo <= value <= hi:
-        what = f" ({bound_name})" if bound_name else ""
-        raise ValueError(f"therapy {name} = {value!r}: must be in [{lo:g}, {hi:g}] {unit}{what}")
-    return float(value)
+    return check_bounded(f"therapy {name}", value, lo, hi, unit, bound_name=bound_name)
 
 
 def pack_therapy(config: TherapyConfig, params: ItbotParams) -> np.ndarray:

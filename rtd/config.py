@@ -19,7 +19,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from model.params import ItbotParams, ParamError, check_table, read_toml, with_overrides
+from model.params import ItbotParams, ParamError, check_bounded, check_table, read_toml, with_overrides
 from rt_core.control import PRESETS, ControllerConfig, ControllerConfigError, preset
 from rt_core.effort import EffortConfig
 from rt_core.pacer import SWITCH_INTERVAL_S
@@ -145,14 +145,13 @@ def _check(where: str, value: Any, m: dict[str, Any]) -> Any:
         return value
     if kind == "int?" and value is None:
         return None
-    if kind in ("int", "int?"):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where} = {value!r}: must be an integer")
-    elif isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where} = {value!r}: must be a finite number")
-    if not m["lo"] <= value <= m["hi"]:
-        raise ConfigError(f"{where} = {value!r}: must be in [{m['lo']:g}, {m['hi']:g}]")
-    return value if kind in ("int", "int?") else float(value)
+    integer = kind in ("int", "int?")
+    if integer and isinstance(value, float):  # TOML integers arrive as int: 2.0 is not one
+        raise ConfigError(f"{where} = {value!r}: must be a whole number")
+    try:
+        return check_bounded(where, value, m["lo"], m["hi"], integer=integer)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 _CONTROLLER_KEYS = {"preset", "covariances", "kind", "kp", "kd", "p0", "q", "r", "include_rotor",

@@ -52,9 +52,13 @@ from rt_core.control import (
     preset,
 )
 from rt_core.cycle import (
+    RtBuffers,
+    warm_up,
+)
+from rt_core.effort import EffortConfig
+from rt_core.mailbox import (
     ACK_INVALID_STATE,
     ACK_OK,
-    BRAKE_RELEASED_PHASE,
     CMD_DISABLE,
     CMD_ENABLE,
     CMD_FREE_DRIVE_OFF,
@@ -66,22 +70,6 @@ from rt_core.cycle import (
     CMD_START,
     CMD_STOP,
     CMD_THERAPY,
-    D_ACK_ID,
-    D_BRAKE_KEEP,
-    D_BRAKE_PHASE,
-    D_EST_INIT,
-    D_EST_N,
-    D_ESTOP_COUNT,
-    D_ESTOP_REQ,
-    D_ESTOP_SEQ,
-    D_FAULT_HOLD,
-    D_FRESH_N,
-    D_HB_ARMED,
-    D_HB_DEADLINE,
-    D_MODE,
-    D_RECOVERY,
-    D_SEQ,
-    D_THERAPY,
     R_BAD_TABLE,
     R_CAUSE_PERSISTS,
     R_JUST_LATCHED,
@@ -90,12 +78,8 @@ from rt_core.cycle import (
     R_NOT_SETTLED,
     R_OUT_OF_LIMITS,
     R_PLANT_NOT_ALIVE,
-    TORQUE_MODES,
     Ack,
-    RtBuffers,
-    warm_up,
 )
-from rt_core.effort import EffortConfig
 from rt_core.pacer import LoopStats, Pacer, configure_realtime, freeze_gc, thaw_gc
 from rt_core.plant import (
     RECOVERY_DONE,
@@ -120,7 +104,28 @@ from rt_core.safety import (
     SafetyConfig,
     fault_message,
 )
-from rt_core.state import BRAKE_PHASE_NAMES, DAEMON_STATE
+from rt_core.state import (
+    BRAKE_PHASE_NAMES,
+    BRAKE_RELEASED_PHASE,
+    D_ACK_ID,
+    D_BRAKE_KEEP,
+    D_BRAKE_PHASE,
+    D_EST_INIT,
+    D_EST_N,
+    D_ESTOP_COUNT,
+    D_ESTOP_REQ,
+    D_ESTOP_SEQ,
+    D_FAULT_HOLD,
+    D_FRESH_N,
+    D_HB_ARMED,
+    D_HB_DEADLINE,
+    D_MODE,
+    D_RECOVERY,
+    D_SEQ,
+    D_THERAPY,
+    DAEMON_STATE,
+    TORQUE_MODES,
+)
 from rt_core.tasks import task_catalog
 from rt_core.therapy import TW_SIZE, TherapyConfig, therapy_status
 from rt_core.trajectory import Phase
@@ -187,6 +192,21 @@ class _PlantRecovery:
 DAEMON_FAULTS = {
     "stall": Fault("the RT loop sleeps `stall_us` in each of the next `cycles` cycles (default 1), on any "
                    "plant", uses=("stall_us", "cycles"), needs=("stall_us",)),
+}
+
+
+# Which mailbox commands each protocol command posts: `wire.protocol.COMMANDS[name].modes` must be the
+# modes those accept (rt_core.mailbox.CMD_MODES), plus the modes the daemon answers without the
+# cycle (DAEMON_ONLY_MODES); tests/test_cycle.py checks that the two statements agree.
+MAILBOX_COMMANDS: dict[str, tuple[int, ...]] = {
+    "enable": (CMD_ENABLE,), "disable": (CMD_DISABLE,), "stop": (CMD_STOP,), "reset": (CMD_RESET,),
+    "start": (CMD_START,), "home": (CMD_START,), "move": (CMD_START,), "jog": (CMD_START,),
+    "free_drive": (CMD_FREE_DRIVE_ON, CMD_FREE_DRIVE_OFF),
+    "therapy": (CMD_THERAPY, CMD_FREE_DRIVE_ON, CMD_FREE_DRIVE_OFF),  # mode "free" is free-drive on / off
+    "set_gains": (CMD_SET_GAINS,), "set_controller": (CMD_SET_CONTROLLER,),
+}
+DAEMON_ONLY_MODES: dict[str, tuple[int, ...]] = {
+    "reset": (MODE_IDLE,),  # reset pose=rest in IDLE repositions a simulated arm; no mailbox command
 }
 
 

@@ -7,6 +7,8 @@ import numpy as np
 from drivers.virtual import VirtualPlant
 from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core import cycle as C
+from rt_core import mailbox as MB
+from rt_core import state as ST
 from rt_core.control import ControllerConfig
 from rt_core.safety import SafetyConfig
 from rt_core.tasks import build_task
@@ -42,7 +44,7 @@ class Loop:
 
     @property
     def mode(self):
-        return int(self.b.D[C.D_MODE])
+        return int(self.b.D[ST.D_MODE])
 
     def step(self, n=1):
         b = self.b
@@ -65,13 +67,13 @@ class Loop:
         is; returns its table."""
         self.step(200)
         if self.mode != MODE_ENABLED:
-            self.command(C.CMD_ENABLE)
+            self.command(MB.CMD_ENABLE)
         while self.mode != MODE_ENABLED:  # a falling arm (vertical, torque off in IDLE) is stopped first
             self.step()
         self.step(300)
         q = self.b.row[T_QHAT1:T_QHAT1 + 2].copy()
         table = build_task(task, params, self.params, q).ref_array()
-        self.command(C.CMD_START, self.b.stage_task(table), 0.0)
+        self.command(MB.CMD_START, self.b.stage_task(table), 0.0)
         return table
 
 

@@ -15,6 +15,8 @@ import pytest
 
 from model.params import DEFAULT_PARAMS, with_overrides
 from rt_core import cycle as C
+from rt_core import safety as SF
+from rt_core import state as ST
 from rt_core.control import O_DQHAT, O_INNOV, O_QHAT, O_SAT, O_SIZE
 from rt_core.plant import SENS_FAULT, SENS_FRESH, SENS_Q1, SENS_STATUS1, STATUS_OPERATION_ENABLED, new_sensors
 from rt_core.safety import (
@@ -68,23 +70,23 @@ def check(setup, torque_on=True):
     sens[SENS_Q1:SENS_Q1 + 2] = (0.3, 0.9)
     sens[SENS_STATUS1:SENS_STATUS1 + 2] = STATUS_OPERATION_ENABLED
     D = C.new_daemon_state()
-    D[C.D_MODE] = MODE_ENABLED
-    D[C.D_EST_INIT] = 1.0
-    D[C.D_STILL_Q:C.D_STILL_Q + 2] = math.nan  # the reading just changed: no stuck travel
+    D[ST.D_MODE] = MODE_ENABLED
+    D[ST.D_EST_INIT] = 1.0
+    D[ST.D_STILL_Q:ST.D_STILL_Q + 2] = math.nan  # the reading just changed: no stuck travel
     out = np.zeros(O_SIZE)
     out[O_QHAT:O_QHAT + 2] = (0.3, 0.9)
-    D[C.D_REF], D[C.D_REF + 3] = 0.3, 0.9
+    D[ST.D_REF], D[ST.D_REF + 3] = 0.3, 0.9
     args = {"late_ns": 0, "period_ns": 1_000_000, "t": T}
     setup(sens, D, out, args)
-    C._checks(sens, D, L, out, True, torque_on, args["t"], args["late_ns"], args["period_ns"])
+    SF.run_checks(sens, D, L, out, True, torque_on, args["t"], args["late_ns"], args["period_ns"])
     mode = C._latch(D, L, MODE_ENABLED, 1)
-    return (int(D[C.D_TRIP]), int(D[C.D_TRIP + 1])), mode
+    return (int(D[ST.D_TRIP]), int(D[ST.D_TRIP + 1])), mode
 
 
 def estimate(j, value):
     def setup(sens, D, out, args):
         out[O_QHAT + j] = value
-        D[C.D_REF + 3 * j] = value  # no following error
+        D[ST.D_REF + 3 * j] = value  # no following error
     return setup
 
 
@@ -102,27 +104,27 @@ speed, innovation = output(O_DQHAT), output(O_INNOV)
 
 def error(j, value):
     def setup(sens, D, out, args):
-        D[C.D_REF + 3 * j] = out[O_QHAT + j] + value
+        D[ST.D_REF + 3 * j] = out[O_QHAT + j] + value
     return setup
 
 
 def saturated(j, previous):
     def setup(sens, D, out, args):
-        D[C.D_SAT_RUN + j] = previous
+        D[ST.D_SAT_RUN + j] = previous
         out[O_SAT + j] = 1.0
     return setup
 
 
 def still(j, travel):
     def setup(sens, D, out, args):
-        D[C.D_STILL_Q + j] = sens[SENS_Q1 + j]  # the reading did not change ...
-        D[C.D_STILL_TRAVEL + j] = travel  # ... while the reference travelled this far (dq_ref 0 now)
+        D[ST.D_STILL_Q + j] = sens[SENS_Q1 + j]  # the reading did not change ...
+        D[ST.D_STILL_TRAVEL + j] = travel  # ... while the reference travelled this far (dq_ref 0 now)
     return setup
 
 
 def emf(j, excess):
     def setup(sens, D, out, args):
-        D[(C.D_EMF_POS if excess > 0 else C.D_EMF_NEG) + j] = abs(excess)
+        D[(ST.D_EMF_POS if excess > 0 else ST.D_EMF_NEG) + j] = abs(excess)
     return setup
 
 
@@ -130,15 +132,15 @@ def counter(slot, previous, **now):
     def setup(sens, D, out, args):
         D[slot] = previous
         args.update(now)
-        if slot == C.D_STALE_RUN:
+        if slot == ST.D_STALE_RUN:
             sens[SENS_FRESH] = 0.0
     return setup
 
 
 def deadman(late_by):
     def setup(sens, D, out, args):
-        D[C.D_HB_ARMED] = 1.0
-        D[C.D_HB_DEADLINE] = T - late_by
+        D[ST.D_HB_ARMED] = 1.0
+        D[ST.D_HB_DEADLINE] = T - late_by
     return setup
 
 
@@ -172,12 +174,13 @@ BOUNDS = [  # (name, setup just inside, setup just outside, code, joint)
        j + 1) for j in range(2)],
     *[(f"joint {j + 1} back-EMF {sign:+d}", emf(j, sign * (S.emf_travel - EPS)), emf(j, sign * S.emf_travel),
        F_SPEED_MISMATCH, j + 1) for j in range(2) for sign in (1, -1)],
-    ("plant silence", counter(C.D_STALE_RUN, S.silence_cycles - 1), counter(C.D_STALE_RUN, S.silence_cycles),
+    ("plant silence", counter(ST.D_STALE_RUN, S.silence_cycles - 1),
+     counter(ST.D_STALE_RUN, S.silence_cycles),
      F_PLANT_SILENT, 0),
-    ("missed deadlines", counter(C.D_MISS_RUN, S.missed_deadlines - 2, late_ns=1_000_001),
-     counter(C.D_MISS_RUN, S.missed_deadlines - 1, late_ns=1_000_001), F_DEADLINE, 0),
-    ("a late cycle is one beyond a period", counter(C.D_MISS_RUN, S.missed_deadlines - 1, late_ns=1_000_000),
-     counter(C.D_MISS_RUN, S.missed_deadlines - 1, late_ns=1_000_001), F_DEADLINE, 0),
+    ("missed deadlines", counter(ST.D_MISS_RUN, S.missed_deadlines - 2, late_ns=1_000_001),
+     counter(ST.D_MISS_RUN, S.missed_deadlines - 1, late_ns=1_000_001), F_DEADLINE, 0),
+    ("a late cycle is one beyond a period", counter(ST.D_MISS_RUN, S.missed_deadlines - 1, late_ns=1_000_000),
+     counter(ST.D_MISS_RUN, S.missed_deadlines - 1, late_ns=1_000_001), F_DEADLINE, 0),
     ("deadman", deadman(0.0), deadman(1e-6), F_HEARTBEAT, 0),
     ("watchdog", gap(round(S.watchdog_gap * 1e9)), gap(round(S.watchdog_gap * 1e9) + 1), F_WATCHDOG, 0),
 ]

@@ -24,7 +24,8 @@ from drivers.can.plant import CanPlant
 from drivers.can.zb12 import Zb12Config, Zb12Plant
 from fpga_sim.drive import X_BRAKE1
 from model.params import DEFAULT_PARAMS, with_overrides
-from rt_core import cycle as C
+from rt_core import mailbox as MB
+from rt_core import state as ST
 from rt_core.plant import PlantError
 from wire.state import MODE_ENABLED, MODE_ESTOP, MODE_IDLE
 
@@ -58,7 +59,7 @@ class Record:
             self.brake.append(self.em.X[X_BRAKE1:X_BRAKE1 + 2].copy())
             self.current.append(self.em.i_ref.copy())
             self.q.append(self.loop.plant.virtual_drives.true_state[:2].copy())
-            self.phase.append(self.loop.b.D[C.D_BRAKE_PHASE])
+            self.phase.append(self.loop.b.D[ST.D_BRAKE_PHASE])
             self.mode.append(self.loop.mode)
 
     def until(self, done, limit=400):
@@ -87,19 +88,19 @@ def test_the_vertical_arm_is_held_through_enable_disable_and_estop(kind, request
     try:
         rec.step(300)  # IDLE after start-up: the brakes hold, the arm does not move at all
         _, current, q, phase = rec.arrays(0)
-        assert np.all(current == 0.0) and np.all(phase == C.BRAKE_ENGAGED_PHASE)
+        assert np.all(current == 0.0) and np.all(phase == ST.BRAKE_ENGAGED_PHASE)
         assert np.abs(q - q[0]).max() < 1e-9
 
         # enable: the torque first, the brakes open after it; the cycle sees them open only then
         mark = len(rec.q)
-        loop.command(C.CMD_ENABLE)
-        rec.until(lambda: b.D[C.D_BRAKE_PHASE] == C.BRAKE_RELEASED_PHASE)
+        loop.command(MB.CMD_ENABLE)
+        rec.until(lambda: b.D[ST.D_BRAKE_PHASE] == ST.BRAKE_RELEASED_PHASE)
         rec.step(300)
         brake, current, q, phase = rec.arrays(mark)
         torque_on = first(np.all(current != 0.0, axis=1))
         opened = first(np.all(brake == 0.0, axis=1))
         assert torque_on < opened  # the drive holds torque before the brake opens
-        released_at = first(phase == C.BRAKE_RELEASED_PHASE)
+        released_at = first(phase == ST.BRAKE_RELEASED_PHASE)
         sag = np.abs(q - q[0]).max()
         assert np.all(current[torque_on:] != 0.0)  # and keeps holding
         assert released_at >= opened - 1  # not released before it is
@@ -108,9 +109,9 @@ def test_the_vertical_arm_is_held_through_enable_disable_and_estop(kind, request
 
         # disable (Category 1): the brakes clamp, then the torque goes
         mark = len(rec.q)
-        loop.command(C.CMD_DISABLE)
-        rec.until(lambda: loop.mode == MODE_IDLE and b.D[C.D_BRAKE_PHASE] == C.BRAKE_ENGAGED_PHASE
-                  and b.D[C.D_BRAKE_KEEP] == 0.0)
+        loop.command(MB.CMD_DISABLE)
+        rec.until(lambda: loop.mode == MODE_IDLE and b.D[ST.D_BRAKE_PHASE] == ST.BRAKE_ENGAGED_PHASE
+                  and b.D[ST.D_BRAKE_KEEP] == 0.0)
         rec.step(500)
         brake, current, q, phase = rec.arrays(mark)
         clamped = first(np.all(brake == 1.0, axis=1))
@@ -121,11 +122,11 @@ def test_the_vertical_arm_is_held_through_enable_disable_and_estop(kind, request
         assert np.abs(q - q[0]).max() < 2e-3 and np.abs(q[-100:] - q[clamped + 1]).max() < 1e-6
 
         # e-stop (Category 0 + brakes): the torque at once, the arm coasts for the engage delay only
-        loop.command(C.CMD_ENABLE)
-        rec.until(lambda: b.D[C.D_BRAKE_PHASE] == C.BRAKE_RELEASED_PHASE)
+        loop.command(MB.CMD_ENABLE)
+        rec.until(lambda: b.D[ST.D_BRAKE_PHASE] == ST.BRAKE_RELEASED_PHASE)
         rec.step(200)
         mark = len(rec.q)
-        b.D[C.D_ESTOP_REQ] = 1.0
+        b.D[ST.D_ESTOP_REQ] = 1.0
         rec.step(1000)
         brake, current, q, phase = rec.arrays(mark)
         assert rec.mode[-1] == MODE_ESTOP and np.all(current[1:] == 0.0)
@@ -133,7 +134,7 @@ def test_the_vertical_arm_is_held_through_enable_disable_and_estop(kind, request
         assert clamped <= 30  # the 25 ms engage delay (+ a cycle per hop of the command)
         assert np.abs(q - q[0]).max() < 5e-3  # "within 5 mrad of where it stopped" (issue 13)
         assert np.abs(q[-900:] - q[-900]).max() < 1e-6  # the clamped brakes stop it (slipping) and hold it
-        assert np.all(phase[-10:] == C.BRAKE_ENGAGED_PHASE)
+        assert np.all(phase[-10:] == ST.BRAKE_ENGAGED_PHASE)
         print(f"\n[{kind}] enable: current on at cycle {torque_on}, brakes open at {opened}, cycle's phase "
               f"released at {released_at}, arm moved {sag * 1e3:.3f} mrad; disable: clamped at {disable[0]}, "
               f"current off at {disable[1]}, arm moved {disable[2] * 1e3:.3f} mrad; e-stop: clamped at "

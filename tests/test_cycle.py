@@ -8,6 +8,9 @@ import pytest
 
 from model.params import DEFAULT_PARAMS
 from rt_core import cycle as C
+from rt_core import mailbox as MB
+from rt_core import safety as SF
+from rt_core import state as ST
 from rt_core.control import K_KP, O_DQHAT, O_QHAT, ControllerConfig
 from rt_core.dfk import S_X
 from rt_core.plant import (
@@ -79,11 +82,11 @@ class Harness:
 
     @property
     def mode(self):
-        return int(self.D[C.D_MODE])
+        return int(self.D[ST.D_MODE])
 
     @property
     def seq(self):
-        return int(self.D[C.D_SEQ])
+        return int(self.D[ST.D_SEQ])
 
     def fill(self):
         s = self.b.sens
@@ -106,7 +109,7 @@ class Harness:
             self.b.promote()
             self.t += DT
             if self.track:
-                self.q = self.D[[C.D_REF, C.D_REF + 3]].copy()
+                self.q = self.D[[ST.D_REF, ST.D_REF + 3]].copy()
             else:
                 self.q = self.q + np.asarray(dq) * DT
 
@@ -118,18 +121,18 @@ class Harness:
         return ack
 
     def settle(self):
-        self.step(int(self.b.L[C.L_SETTLE_N]) + 5)
+        self.step(int(self.b.L[SF.L_SETTLE_N]) + 5)
 
     def enabled(self):
         self.settle()
-        assert self.command(C.CMD_ENABLE).ok and self.mode == MODE_ENABLED
-        self.step(int(self.b.L[C.L_BRAKE_REL_N]) + 5)  # the brakes open after the torque is on
-        assert self.D[C.D_BRAKE_PHASE] == C.BRAKE_RELEASED_PHASE
+        assert self.command(MB.CMD_ENABLE).ok and self.mode == MODE_ENABLED
+        self.step(int(self.b.L[SF.L_BRAKE_REL_N]) + 5)  # the brakes open after the torque is on
+        assert self.D[ST.D_BRAKE_PHASE] == ST.BRAKE_RELEASED_PHASE
         return self
 
     def start(self, traj, lifted=False):
         serial = self.b.stage_task(traj.ref_array())
-        return self.command(C.CMD_START, serial, float(lifted))
+        return self.command(MB.CMD_START, serial, float(lifted))
 
     def ring_row(self, seq):
         slot = seq % self.b.ring.shape[0]
@@ -138,8 +141,8 @@ class Harness:
 
     def fault(self):
         D = self.D
-        return (int(D[C.D_FAULT]), int(D[C.D_FAULT_JOINT]), float(D[C.D_FAULT_VALUE]),
-                float(D[C.D_FAULT_LIMIT]))
+        return (int(D[ST.D_FAULT]), int(D[ST.D_FAULT_JOINT]), float(D[ST.D_FAULT_VALUE]),
+                float(D[ST.D_FAULT_LIMIT]))
 
 
 def run_until_fault(h, max_cycles, dq=(0.0, 0.0)):
@@ -160,7 +163,7 @@ def assert_tripped_with_zero_torque(h, seq, code, joint):
     row = h.ring_row(seq)
     assert row[T_MODE] == MODE_FAULT and row[T_FAULT] == code
     assert row[T_TAU1] == 0.0 and row[T_TAU1 + 1] == 0.0
-    assert int(h.D[C.D_FAULT_SEQ]) == seq
+    assert int(h.D[ST.D_FAULT_SEQ]) == seq
 
 
 # ------------------------------------------------------------------ start-up, estimator, enable
@@ -171,10 +174,10 @@ def test_idle_is_torque_free_and_the_filter_starts_from_the_first_fresh_sample()
     h.fresh = False
     h.b.sens[SENS_Q1:SENS_Q1 + 2] = math.nan
     h.step(3)
-    assert h.D[C.D_EST_INIT] == 0.0 and np.all(h.b.tau == 0.0) and h.mode == MODE_IDLE
+    assert h.D[ST.D_EST_INIT] == 0.0 and np.all(h.b.tau == 0.0) and h.mode == MODE_IDLE
     h.fresh = True
     h.step()
-    assert h.D[C.D_EST_INIT] == 1.0
+    assert h.D[ST.D_EST_INIT] == 1.0
     assert np.allclose(h.b.out[O_QHAT:O_QHAT + 2], HOME, atol=RPC.max())  # from the sample, not from 0
     h.step(200)
     assert np.all(h.b.tau == 0.0) and h.mode == MODE_IDLE
@@ -183,30 +186,30 @@ def test_idle_is_torque_free_and_the_filter_starts_from_the_first_fresh_sample()
 def test_enable_is_refused_until_the_estimator_settled_then_holds_the_estimate():
     h = Harness(controller=ControllerConfig(kind="fbc"))  # no d_hat: the static arm's "support" not cancelled
     h.step(5)
-    ack = h.command(C.CMD_ENABLE)
-    assert (ack.code, ack.reason) == (C.ACK_REJECTED, C.R_NOT_SETTLED) and h.mode == MODE_IDLE
+    ack = h.command(MB.CMD_ENABLE)
+    assert (ack.code, ack.reason) == (MB.ACK_REJECTED, MB.R_NOT_SETTLED) and h.mode == MODE_IDLE
     h.settle()
-    ack = h.command(C.CMD_ENABLE)
+    ack = h.command(MB.CMD_ENABLE)
     assert ack.ok and h.mode == MODE_ENABLED
     assert np.all(h.b.tau == 0.0)  # the enabling cycle itself still ran with torque off, brakes engaged
-    hold = h.D[C.D_HOLD:C.D_HOLD + 2].copy()
+    hold = h.D[ST.D_HOLD:ST.D_HOLD + 2].copy()
     assert np.allclose(hold, HOME, atol=RPC.max())
     h.step(50)
     assert abs(h.b.tau[0]) > 0.5  # holding against gravity
-    assert h.command(C.CMD_ENABLE).code == C.ACK_INVALID_STATE  # enable twice
+    assert h.command(MB.CMD_ENABLE).code == MB.ACK_INVALID_STATE  # enable twice
 
 
 def test_enable_while_moving_decelerates_smoothly_before_holding():
     h = Harness(SafetyConfig(**LOOSE))
     h.settle()
     h.step(300, dq=(0.4, 0.0))
-    ack = h.command(C.CMD_ENABLE)
+    ack = h.command(MB.CMD_ENABLE)
     assert ack.ok and h.mode == MODE_STOPPING
     h.track = True
     refs = []
     while h.mode == MODE_STOPPING:
         h.step()
-        refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+        refs.append(h.D[ST.D_REF:ST.D_REF + 6].copy())
     assert h.mode == MODE_ENABLED and abs(refs[-1][1]) < 1e-9
     assert max(abs(r[2]) for r in refs) <= 5.0 * (1 + 1e-6)
 
@@ -214,8 +217,8 @@ def test_enable_while_moving_decelerates_smoothly_before_holding():
 def test_enable_outside_the_soft_limits_is_refused():
     h = Harness(q=(P.robot.q1_max + 0.1, 0.9))
     h.settle()
-    ack = h.command(C.CMD_ENABLE)
-    assert (ack.code, ack.reason, ack.joint) == (C.ACK_REJECTED, C.R_OUT_OF_LIMITS, 1)
+    ack = h.command(MB.CMD_ENABLE)
+    assert (ack.code, ack.reason, ack.joint) == (MB.ACK_REJECTED, MB.R_OUT_OF_LIMITS, 1)
 
 
 # ------------------------------------------------------------------ every safety check
@@ -267,7 +270,7 @@ def _stuck_run(h, traj):
     for _ in range(len(traj)):
         seq = h.seq
         h.step()
-        travel += np.abs(h.D[[C.D_REF + 1, C.D_REF + 4]]) * DT
+        travel += np.abs(h.D[[ST.D_REF + 1, ST.D_REF + 4]]) * DT
         if h.mode == MODE_FAULT:
             return seq, travel
     raise AssertionError("no fault")
@@ -281,7 +284,7 @@ def test_a_frozen_reading_trips_sensor_stuck_once_the_reference_travelled_stuck_
     assert_tripped_with_zero_torque(h, seq, F_SENSOR_STUCK, 1)
     _, _, value, limit = h.fault()
     assert limit == 0.02 and value == pytest.approx(travel[0]) and value >= 0.02
-    assert travel[0] - abs(h.D[C.D_REF + 1]) * DT < 0.02  # one cycle earlier it had not travelled enough
+    assert travel[0] - abs(h.D[ST.D_REF + 1]) * DT < 0.02  # one cycle earlier it had not travelled enough
     assert fault_message(*h.fault()).startswith("SENSOR_STUCK: joint 1 reading unchanged while the reference "
                                                 f"travelled {value:.4f} rad")
 
@@ -309,18 +312,18 @@ def test_sensor_stuck_travel_restarts_when_the_reading_changes_and_ignores_stale
     for _ in range(60):  # the reference travels 0.18 rad; a one-count step every 10 ms restarts the travel
         h.q = h.q + np.array([RPC[0], 0.0])
         h.step(10)
-        assert h.mode == MODE_RUNNING and h.D[C.D_STILL_TRAVEL] < 0.02
+        assert h.mode == MODE_RUNNING and h.D[ST.D_STILL_TRAVEL] < 0.02
     h.fresh = False  # stale: no information, no travel (PLANT_SILENT watches this)
-    before = h.D[C.D_STILL_TRAVEL]
+    before = h.D[ST.D_STILL_TRAVEL]
     h.step(50)
-    assert h.mode == MODE_RUNNING and h.D[C.D_STILL_TRAVEL] == before
+    assert h.mode == MODE_RUNNING and h.D[ST.D_STILL_TRAVEL] == before
 
 
 def test_sensor_stuck_does_not_count_while_the_torque_is_off():
     h = Harness(SafetyConfig(**{**LOOSE, "stuck_travel": 0.02}))
     h.settle()
     h.step(500)
-    assert h.mode == MODE_IDLE and h.D[C.D_STILL_TRAVEL] == 0.0
+    assert h.mode == MODE_IDLE and h.D[ST.D_STILL_TRAVEL] == 0.0
 
 
 def test_stuck_travel_below_four_counts_is_refused_with_the_machine_figure():
@@ -346,14 +349,15 @@ def test_speed_mismatch_trips_once_the_back_emf_ran_emf_travel_ahead_of_the_esti
     h = Harness(SafetyConfig(**{**LOOSE, "emf_travel": 0.015, "emf_speed_tolerance": 0.1})).enabled()
     _emf_sample(h, (0.0, 0.0))
     h.step(5)  # consistent: the reading and the back-EMF both say "at rest"
-    assert np.all(h.D[C.D_EMF_POS:C.D_EMF_POS + 2] == 0.0) and np.all(h.D[C.D_EMF_NEG:C.D_EMF_NEG + 2] == 0.0)
+    d = ST.DAEMON_STATE.view(h.D)
+    assert np.all(d.emf_pos == 0.0) and np.all(d.emf_neg == 0.0)
     _emf_sample(h, (0.0, -0.5))  # joint 2's motor turns, its reading stands still
     sums = [0.0]
     while h.mode == MODE_ENABLED:
         seq = h.seq
         h.step()
         sums.append(sums[-1] + (0.5 + h.b.out[O_DQHAT + 1] - 0.1) * DT)  # -diff - tol, diff = -0.5 - dq_hat
-        assert h.D[C.D_EMF_NEG + 1] == pytest.approx(sums[-1], abs=1e-12)
+        assert h.D[ST.D_EMF_NEG + 1] == pytest.approx(sums[-1], abs=1e-12)
     assert_tripped_with_zero_torque(h, seq, F_SPEED_MISMATCH, 2)
     _, _, value, limit = h.fault()
     assert value == pytest.approx(-sums[-1]) and limit == 0.015 and sums[-2] < 0.015 <= sums[-1]
@@ -369,7 +373,7 @@ def test_speed_mismatch_tolerance_grows_with_current_by_the_resistance_uncertain
     h = Harness(safety).enabled()
     _emf_sample(h, (0.9 * tol, 0.0), (current, 0.0))
     h.step(500)
-    assert h.mode == MODE_ENABLED and h.D[C.D_EMF_POS] == 0.0
+    assert h.mode == MODE_ENABLED and h.D[ST.D_EMF_POS] == 0.0
     _emf_sample(h, (1.5 * tol, 0.0), (current, 0.0))
     h.step(500)
     assert h.mode == MODE_FAULT and h.fault()[:2] == (F_SPEED_MISMATCH, 1)
@@ -381,7 +385,7 @@ def test_an_oscillating_speed_difference_cancels_a_drift_adds_up():
     for k in range(60):  # +-0.5 rad/s in 10-cycle halves, 0.6 s: 0.3 rad of |difference| in all
         _emf_sample(h, (0.5 if k % 2 else -0.5, 0.0))
         h.step(10)
-        assert h.mode == MODE_ENABLED and h.D[C.D_EMF_POS] < 0.006 and h.D[C.D_EMF_NEG] < 0.006
+        assert h.mode == MODE_ENABLED and h.D[ST.D_EMF_POS] < 0.006 and h.D[ST.D_EMF_NEG] < 0.006
     _emf_sample(h, (0.5, 0.0))
     h.step(50)
     assert h.mode == MODE_FAULT and h.fault()[:2] == (F_SPEED_MISMATCH, 1)
@@ -392,11 +396,11 @@ def test_speed_mismatch_is_off_without_voltages_and_while_the_torque_is_off():
     h.settle()
     _emf_sample(h, (2.0, 2.0))
     h.step(50)  # IDLE: a hand-moved or falling arm with the drives off is not a fault
-    assert h.mode == MODE_IDLE and not np.any(h.D[C.D_EMF_POS:C.D_EMF_NEG + 2])
+    assert h.mode == MODE_IDLE and not np.any(h.D[ST.D_EMF_POS:ST.D_EMF_NEG + 2])
     h.override = {k: math.nan for k in (SENS_VOLT1, SENS_VOLT1 + 1, SENS_IMEAN1, SENS_IMEAN1 + 1)}  # CAN
-    assert h.command(C.CMD_ENABLE).ok
+    assert h.command(MB.CMD_ENABLE).ok
     h.step(50)
-    assert h.mode == MODE_ENABLED and not np.any(h.D[C.D_EMF_POS:C.D_EMF_NEG + 2])
+    assert h.mode == MODE_ENABLED and not np.any(h.D[ST.D_EMF_POS:ST.D_EMF_NEG + 2])
 
 
 def test_non_finite_estimate():
@@ -485,20 +489,20 @@ def test_the_watchdog_is_the_root_cause_recorded_and_does_not_run_with_torque_of
     h.settle()
     h.period_ns = 2_000_000_000  # a 2 s stall while IDLE: nothing is commanded, nothing to hold
     h.step()
-    assert h.mode == MODE_IDLE and h.D[C.D_FAULT] == 0
+    assert h.mode == MODE_IDLE and h.D[ST.D_FAULT] == 0
     h.period_ns = 1_000_000
-    assert h.command(C.CMD_ENABLE).ok
+    assert h.command(MB.CMD_ENABLE).ok
     h.step(5)
     h.q = h.q + np.array([0.0, 100 * RPC[1]])  # the arm moved during the stall: the innovation trips too
     h.period_ns = 300_000_000
     seq = h.seq
     h.step()
     assert_tripped_with_zero_torque(h, seq, F_WATCHDOG, 0)
-    assert int(h.D[C.D_FAULT_SEEN]) == (1 << F_WATCHDOG) | (1 << F_INNOVATION)
+    assert int(h.D[ST.D_FAULT_SEEN]) == (1 << F_WATCHDOG) | (1 << F_INNOVATION)
     h.period_ns = 1_000_000
-    h.q = h.D[[C.D_Z, C.D_Z + 1]].copy()
+    h.q = h.D[[ST.D_Z, ST.D_Z + 1]].copy()
     h.step(2)
-    assert h.command(C.CMD_RESET).ok and h.mode == MODE_IDLE  # a stall leaves no persisting cause
+    assert h.command(MB.CMD_RESET).ok and h.mode == MODE_IDLE  # a stall leaves no persisting cause
 
 
 @pytest.mark.parametrize("on_simulated", [False, True])
@@ -513,7 +517,7 @@ def test_a_lockstep_plant_has_the_watchdog_only_when_asked(on_simulated):
     if on_simulated:
         assert_tripped_with_zero_torque(h, seq, F_WATCHDOG, 0)
     else:
-        assert h.mode == MODE_ENABLED and h.D[C.D_FAULT] == 0
+        assert h.mode == MODE_ENABLED and h.D[ST.D_FAULT] == 0
         h.period_ns, h.late_ns = 1_000_000, 0
         h.step(3)
         h.q = h.q + np.array([0.0, 100 * RPC[1]])  # a sensor jump still trips its own check
@@ -531,16 +535,16 @@ def test_watchdog_gap_below_two_periods_is_refused():
 
 def test_heartbeat_deadman():
     h = Harness(SafetyConfig(heartbeat_timeout=0.1, category1_faults=())).enabled()
-    h.D[C.D_HB_DEADLINE] = h.t + 0.1
-    h.D[C.D_HB_ARMED] = 1.0
+    h.D[ST.D_HB_DEADLINE] = h.t + 0.1
+    h.D[ST.D_HB_ARMED] = 1.0
     h.step(95)
     assert h.mode == MODE_ENABLED
-    h.D[C.D_HB_DEADLINE] = h.t + 0.1  # refreshed in time
+    h.D[ST.D_HB_DEADLINE] = h.t + 0.1  # refreshed in time
     h.step(95)
     assert h.mode == MODE_ENABLED
     seq = run_until_fault(h, 20)
     assert_tripped_with_zero_torque(h, seq, F_HEARTBEAT, 0)
-    assert h.D[C.D_HB_ARMED] == 0.0
+    assert h.D[ST.D_HB_ARMED] == 0.0
 
 
 def test_torque_checks_do_not_run_while_torque_is_off():
@@ -548,7 +552,7 @@ def test_torque_checks_do_not_run_while_torque_is_off():
     h.settle()
     h.late_ns = 5_000_000
     h.step(100, dq=(0.5, 0.0))  # falling and late, but drives are off
-    assert h.mode == MODE_IDLE and h.D[C.D_FAULT] == 0
+    assert h.mode == MODE_IDLE and h.D[ST.D_FAULT] == 0
 
 
 # ------------------------------------------------------------------ latching and reset
@@ -563,28 +567,28 @@ def test_faults_latch_the_first_is_kept_later_ones_are_counted():
     assert h.mode == MODE_FAULT and h.fault() == first and np.all(h.b.tau == 0.0)
     h.fresh = False
     h.step(20)  # a later fault: counted, the first kept
-    assert h.fault() == first and h.D[C.D_FAULT_SEQ] == seq
-    assert h.D[C.D_FAULT_LATER] == 1 and int(h.D[C.D_FAULT_SEEN]) & (1 << F_PLANT_SILENT)
+    assert h.fault() == first and h.D[ST.D_FAULT_SEQ] == seq
+    assert h.D[ST.D_FAULT_LATER] == 1 and int(h.D[ST.D_FAULT_SEEN]) & (1 << F_PLANT_SILENT)
 
 
 def test_reset_rules():
     h = Harness(SafetyConfig(silence_cycles=10, alive_cycles=10)).enabled()
-    assert h.command(C.CMD_RESET).code == C.ACK_INVALID_STATE  # nothing to reset
+    assert h.command(MB.CMD_RESET).code == MB.ACK_INVALID_STATE  # nothing to reset
     h.fresh = False
     h.step(15)
     assert h.mode == MODE_FAULT
-    ack = h.command(C.CMD_RESET)
-    assert (ack.code, ack.reason, int(ack.value)) == (C.ACK_REJECTED, C.R_CAUSE_PERSISTS, F_PLANT_SILENT)
+    ack = h.command(MB.CMD_RESET)
+    assert (ack.code, ack.reason, int(ack.value)) == (MB.ACK_REJECTED, MB.R_CAUSE_PERSISTS, F_PLANT_SILENT)
     h.fresh = True
     h.step(3)
-    ack = h.command(C.CMD_RESET)  # fresh again, but not for alive_cycles yet
-    assert (ack.code, ack.reason) == (C.ACK_REJECTED, C.R_PLANT_NOT_ALIVE)
+    ack = h.command(MB.CMD_RESET)  # fresh again, but not for alive_cycles yet
+    assert (ack.code, ack.reason) == (MB.ACK_REJECTED, MB.R_PLANT_NOT_ALIVE)
     h.step(10)
-    ack = h.command(C.CMD_RESET)
-    assert ack.ok and h.mode == MODE_IDLE and h.D[C.D_FAULT] == 0
+    ack = h.command(MB.CMD_RESET)
+    assert ack.ok and h.mode == MODE_IDLE and h.D[ST.D_FAULT] == 0
     h.step()
-    assert h.D[C.D_EST_N] == 1  # the filter restarted from a fresh sample
-    assert h.command(C.CMD_ENABLE).reason == C.R_NOT_SETTLED
+    assert h.D[ST.D_EST_N] == 1  # the filter restarted from a fresh sample
+    assert h.command(MB.CMD_ENABLE).reason == MB.R_NOT_SETTLED
 
 
 def test_reset_in_the_cycle_a_fault_latches_is_refused():
@@ -592,10 +596,11 @@ def test_reset_in_the_cycle_a_fault_latches_is_refused():
     h.step()
     h.fresh = False
     h.step(4)
-    h.D[C.D_MODE] = MODE_FAULT  # a reset already queued for an earlier fault ...
-    h.D[C.D_FAULT] = 0
-    ack = h.command(C.CMD_RESET)  # ... meets a new one latched in the same cycle
-    assert (ack.code, ack.reason) == (C.ACK_REJECTED, C.R_JUST_LATCHED) and h.D[C.D_FAULT] == F_PLANT_SILENT
+    h.D[ST.D_MODE] = MODE_FAULT  # a reset already queued for an earlier fault ...
+    h.D[ST.D_FAULT] = 0
+    ack = h.command(MB.CMD_RESET)  # ... meets a new one latched in the same cycle
+    assert (ack.code, ack.reason) == (MB.ACK_REJECTED, MB.R_JUST_LATCHED)
+    assert h.D[ST.D_FAULT] == F_PLANT_SILENT
 
 
 def test_a_fault_during_a_task_ends_it():
@@ -605,7 +610,7 @@ def test_a_fault_during_a_task_ends_it():
     h.step(100)
     h.fresh = False
     h.step(5)
-    assert h.mode == MODE_FAULT and h.D[C.D_TASK] == 0 and np.all(h.b.tau == 0.0)
+    assert h.mode == MODE_FAULT and h.D[ST.D_TASK] == 0 and np.all(h.b.tau == 0.0)
 
 
 # ------------------------------------------------------------------ tasks, smooth stop, e-stop
@@ -620,9 +625,9 @@ def test_task_runs_and_ends_holding_its_last_point():
     h.step(len(traj) - 1)
     assert h.mode == MODE_RUNNING
     h.step()
-    assert h.mode == MODE_ENABLED and np.allclose(h.D[C.D_HOLD:C.D_HOLD + 2], traj.q[-1], atol=0)
+    assert h.mode == MODE_ENABLED and np.allclose(h.D[ST.D_HOLD:ST.D_HOLD + 2], traj.q[-1], atol=0)
     h.step(10)
-    assert np.allclose(h.D[[C.D_REF, C.D_REF + 3]], traj.q[-1])
+    assert np.allclose(h.D[[ST.D_REF, ST.D_REF + 3]], traj.q[-1])
 
 
 def test_a_task_ending_with_a_move_holds_its_last_point_without_stopping():
@@ -645,19 +650,19 @@ def test_start_checks_mode_and_that_the_robot_has_not_moved():
     h = Harness()
     h.settle()
     traj = min_jerk_joint(HOME, (0.45, 1.1), 0.5, P)
-    assert h.start(traj).code == C.ACK_INVALID_STATE
-    h.command(C.CMD_ENABLE)
-    h.step(int(h.b.L[C.L_BRAKE_REL_N]))
+    assert h.start(traj).code == MB.ACK_INVALID_STATE
+    h.command(MB.CMD_ENABLE)
+    h.step(int(h.b.L[SF.L_BRAKE_REL_N]))
     far = min_jerk_joint((0.35, 0.9), (0.45, 1.1), 0.5, P)
     ack = h.start(far)
-    assert (ack.code, ack.reason, ack.joint) == (C.ACK_REJECTED, C.R_MOVED, 1) and h.mode == MODE_ENABLED
+    assert (ack.code, ack.reason, ack.joint) == (MB.ACK_REJECTED, MB.R_MOVED, 1) and h.mode == MODE_ENABLED
 
 
 def test_start_waits_for_its_own_table():
     h = Harness().enabled()
     traj = min_jerk_joint(h.b.out[O_QHAT:O_QHAT + 2], (0.45, 1.1), 0.5, P)
     h.b.stage_task(traj.ref_array())
-    cid = h.b.post(C.CMD_START, h.b.staged[0] + 1.0)  # names a table the cycle has not been handed
+    cid = h.b.post(MB.CMD_START, h.b.staged[0] + 1.0)  # names a table the cycle has not been handed
     h.step(3)
     assert h.b.ack(cid) is None and h.mode == MODE_ENABLED
     h.b.cancel()
@@ -673,18 +678,18 @@ def test_smooth_stop_never_jumps(fraction):
     refs = []
     for _ in range(int(fraction * len(traj))):
         h.step()
-        refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+        refs.append(h.D[ST.D_REF:ST.D_REF + 6].copy())
     stop_at = len(refs)
-    assert h.command(C.CMD_STOP).ok and h.mode == MODE_STOPPING
-    refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
-    assert h.command(C.CMD_STOP).ok and h.mode == MODE_STOPPING  # stop while stopping: a no-op
-    refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+    assert h.command(MB.CMD_STOP).ok and h.mode == MODE_STOPPING
+    refs.append(h.D[ST.D_REF:ST.D_REF + 6].copy())
+    assert h.command(MB.CMD_STOP).ok and h.mode == MODE_STOPPING  # stop while stopping: a no-op
+    refs.append(h.D[ST.D_REF:ST.D_REF + 6].copy())
     while h.mode == MODE_STOPPING:
         h.step()
-        refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+        refs.append(h.D[ST.D_REF:ST.D_REF + 6].copy())
     assert h.mode == MODE_ENABLED
     h.step(5)
-    refs.append(h.D[C.D_REF:C.D_REF + 6].copy())
+    refs.append(h.D[ST.D_REF:ST.D_REF + 6].copy())
     r = np.array(refs)
     q, dq, ddq = r[:, [0, 3]], r[:, [1, 4]], r[:, [2, 5]]
     a_max = max(5.0, np.abs(ddq[stop_at]).max())
@@ -705,7 +710,7 @@ def test_task_that_ends_moving_is_stopped_smoothly():
     assert h.mode == MODE_STOPPING
     while h.mode == MODE_STOPPING:
         h.step()
-    assert h.mode == MODE_ENABLED and h.D[C.D_HOLD] > traj.q[-1, 0]
+    assert h.mode == MODE_ENABLED and h.D[ST.D_HOLD] > traj.q[-1, 0]
 
 
 def _in_mode(mode):
@@ -720,7 +725,7 @@ def _in_mode(mode):
         assert h.start(min_jerk_joint(q0, (q0[0] + 0.5, q0[1]), 1.0, P)).ok
         h.step(300)
         if mode == MODE_STOPPING:
-            assert h.command(C.CMD_STOP).ok
+            assert h.command(MB.CMD_STOP).ok
     if mode == MODE_FAULT:
         h.fresh = False
         h.step(5)
@@ -734,23 +739,23 @@ def test_estop_from_every_mode_zero_torque_in_the_same_cycle(mode):
     h = _in_mode(mode)
     fault_before = h.fault()
     received = h.seq
-    h.D[C.D_ESTOP_REQ] = 1.0
+    h.D[ST.D_ESTOP_REQ] = 1.0
     h.step()
-    assert h.mode == MODE_ESTOP and h.D[C.D_ESTOP_SEQ] == received
+    assert h.mode == MODE_ESTOP and h.D[ST.D_ESTOP_SEQ] == received
     assert np.all(h.b.tau == 0.0) and h.ring_row(received)[T_MODE] == MODE_ESTOP
     assert h.ring_row(received)[T_TAU1] == 0.0 and h.fault() == fault_before  # a fault is kept
-    h.D[C.D_ESTOP_REQ] = 1.0  # again: a no-op
+    h.D[ST.D_ESTOP_REQ] = 1.0  # again: a no-op
     h.step(20)
-    assert h.mode == MODE_ESTOP and h.D[C.D_ESTOP_COUNT] == 2
-    assert h.command(C.CMD_ENABLE).code == C.ACK_INVALID_STATE
-    assert h.command(C.CMD_RESET).ok and h.mode == MODE_IDLE
+    assert h.mode == MODE_ESTOP and h.D[ST.D_ESTOP_COUNT] == 2
+    assert h.command(MB.CMD_ENABLE).code == MB.ACK_INVALID_STATE
+    assert h.command(MB.CMD_RESET).ok and h.mode == MODE_IDLE
 
 
 def test_estop_wins_over_a_command_in_the_same_cycle():
     h = Harness()
     h.settle()
-    h.D[C.D_ESTOP_REQ] = 1.0
-    assert h.command(C.CMD_ENABLE).ok  # taken, then overridden by the e-stop of the same cycle
+    h.D[ST.D_ESTOP_REQ] = 1.0
+    assert h.command(MB.CMD_ENABLE).ok  # taken, then overridden by the e-stop of the same cycle
     assert h.mode == MODE_ESTOP and np.all(h.b.tau == 0.0)
 
 
@@ -760,24 +765,24 @@ def test_estop_wins_over_a_command_in_the_same_cycle():
 def test_gain_change_ramps_while_torque_is_on_and_is_immediate_when_off():
     h = Harness().enabled()
     h.b.stage_controller(ControllerConfig(kp=(200.0, 100.0)))
-    assert h.command(C.CMD_SET_GAINS).ok
-    n = int(h.b.L[C.L_RAMP_N])
+    assert h.command(MB.CMD_SET_GAINS).ok
+    n = int(h.b.L[SF.L_RAMP_N])
     seen = []
     for _ in range(n + 5):
         h.step()
         seen.append(h.b.K[K_KP])
     assert seen[0] == pytest.approx(100.0 + 100.0 / n) and seen[n // 2 - 1] == pytest.approx(150.0)
     assert seen[-1] == 200.0 and np.all(np.diff(seen) >= 0)
-    assert h.command(C.CMD_DISABLE).ok and h.mode == MODE_IDLE
+    assert h.command(MB.CMD_DISABLE).ok and h.mode == MODE_IDLE
     h.b.stage_controller(ControllerConfig(kp=(50.0, 50.0)))
-    assert h.command(C.CMD_SET_CONTROLLER).ok and h.b.K[K_KP] == 50.0
+    assert h.command(MB.CMD_SET_CONTROLLER).ok and h.b.K[K_KP] == 50.0
 
 
 def test_set_controller_is_refused_while_running():
     h = _in_mode(MODE_RUNNING)
     h.b.stage_controller(ControllerConfig(kind="fbc"))
-    assert h.command(C.CMD_SET_CONTROLLER).code == C.ACK_INVALID_STATE
-    assert h.command(C.CMD_SET_GAINS).ok
+    assert h.command(MB.CMD_SET_CONTROLLER).code == MB.ACK_INVALID_STATE
+    assert h.command(MB.CMD_SET_GAINS).ok
 
 
 def test_the_cycle_does_not_allocate():
@@ -795,7 +800,7 @@ def test_the_cycle_does_not_allocate():
     try:
         before = rtsys.get_allocation_stats().alloc
         h.step(300)
-        assert h.command(C.CMD_STOP).ok  # a command, a smooth-stop plan, the stop, the hold
+        assert h.command(MB.CMD_STOP).ok  # a command, a smooth-stop plan, the stop, the hold
         h.step(300)
         allocated = rtsys.get_allocation_stats().alloc - before
     finally:
@@ -838,7 +843,7 @@ def _in_mode(mode):
     if mode == MODE_IDLE:
         return h
     if mode == MODE_ESTOP:
-        h.D[C.D_ESTOP_REQ] = 1.0
+        h.D[ST.D_ESTOP_REQ] = 1.0
         h.step()
         return h
     if mode == MODE_FAULT:
@@ -848,13 +853,13 @@ def _in_mode(mode):
         return h
     h.enabled()
     if mode == MODE_FREE_DRIVE:
-        assert h.command(C.CMD_FREE_DRIVE_ON).ok
+        assert h.command(MB.CMD_FREE_DRIVE_ON).ok
     elif mode in (MODE_RUNNING, MODE_STOPPING):
         h.track = True
         assert h.start(min_jerk_joint(h.b.out[O_QHAT:O_QHAT + 2], (0.5, 1.2), 2.0, P)).ok
         h.step(200)
         if mode == MODE_STOPPING:
-            assert h.command(C.CMD_STOP).ok
+            assert h.command(MB.CMD_STOP).ok
     assert h.mode == mode
     return h
 
@@ -866,16 +871,45 @@ def test_the_command_mode_table_is_what_the_cycle_enforces():
 
     modes = (MODE_IDLE, MODE_ENABLED, MODE_RUNNING, MODE_STOPPING, MODE_FAULT, MODE_ESTOP, MODE_FREE_DRIVE)
     assert set(modes) == set(MODE_NAMES)
-    for cmd, accepted in C.CMD_MODES.items():
+    for cmd, accepted in MB.CMD_MODES.items():
         for mode in modes:
             h = _in_mode(mode)
             arg0 = 0.0
-            if cmd == C.CMD_START:
+            if cmd == MB.CMD_START:
                 move = min_jerk_joint(h.b.out[O_QHAT:O_QHAT + 2], (0.5, 1.2), 2.0, P)
                 arg0 = h.b.stage_task(move.ref_array())
             cid = h.b.post(cmd, arg0)
             h.step()
             ack = h.b.ack(cid)
             assert ack is not None, (cmd, MODE_NAMES[mode])
-            refused = ack.code == C.ACK_INVALID_STATE
+            refused = ack.code == MB.ACK_INVALID_STATE
             assert refused == (mode not in accepted), (cmd, MODE_NAMES[mode], ack)
+    for unknown in (len(MB.CMD_MODE_MASK), 99):  # a code outside the table is refused in every mode
+        h = _in_mode(MODE_ENABLED)
+        ack = _post_and_step(h, unknown)
+        assert ack.code == MB.ACK_INVALID_STATE and h.mode == MODE_ENABLED
+
+
+def _post_and_step(h, cmd):
+    cid = h.b.post(cmd)
+    h.step()
+    return h.b.ack(cid)
+
+
+def test_the_protocol_expects_the_modes_the_mailbox_accepts():
+    """wire.protocol's CommandSpec modes (what clients and the HMI pre-check) are the union of
+    CMD_MODES over the mailbox commands each protocol command posts, plus what the daemon answers
+    itself; the wire package cannot import rt_core, so this test is where the two statements meet."""
+    from rtd.daemon import DAEMON_ONLY_MODES, MAILBOX_COMMANDS
+    from wire.protocol import COMMANDS
+    from wire.state import ANY_MODE
+
+    for name, spec in COMMANDS.items():
+        if name not in MAILBOX_COMMANDS:
+            assert spec.modes == ANY_MODE, name  # status, estop, heartbeat ...: no mode rule
+            continue
+        accepted = {m for cmd in MAILBOX_COMMANDS[name] for m in MB.CMD_MODES[cmd]}
+        assert set(spec.modes) == accepted | set(DAEMON_ONLY_MODES.get(name, ())), name
+    assert set(MAILBOX_COMMANDS) <= set(COMMANDS)
+    assert {c for codes in MAILBOX_COMMANDS.values() for c in codes} == set(MB.CMD_MODES)
+    assert MB.CMD_MODE_MASK[MB.CMD_START] == 1 << MODE_ENABLED and MB.CMD_MODE_MASK[0] == 0

@@ -37,7 +37,7 @@ from daemon_process import (
 
 from drivers.virtual import VirtualPlant
 from model.params import DEFAULT_PARAMS, with_overrides
-from rt_core import cycle as C
+from rt_core import state as ST
 from rt_core.control import preset
 from rt_core.plant import FAULT_DRIVE, RECOVERY_DONE, RECOVERY_FAILED, RECOVERY_RUNNING, SENS_FAULT, Recovery
 from rt_core.safety import SafetyConfig
@@ -333,14 +333,14 @@ def test_a_beat_after_the_armed_deadline_neither_refreshes_nor_disarms_the_deadm
     D = daemon.buffers.D
     arm, disarm = (Request("heartbeat", {"deadman": a}) for a in ("arm", "disarm"))
     assert daemon._heartbeat(arm)["deadman"] == {"armed": True, "timeout_s": 0.5, "expired": False}
-    assert D[C.D_HB_DEADLINE] == pytest.approx(daemon.now() + 0.5, abs=0.05)
-    D[C.D_HB_DEADLINE] = daemon.now() - 1e-3  # the daemon was frozen past it
+    assert D[ST.D_HB_DEADLINE] == pytest.approx(daemon.now() + 0.5, abs=0.05)
+    D[ST.D_HB_DEADLINE] = daemon.now() - 1e-3  # the daemon was frozen past it
     for beat in (arm, Request("heartbeat", {}), disarm):
-        deadline = D[C.D_HB_DEADLINE]
+        deadline = D[ST.D_HB_DEADLINE]
         assert daemon._heartbeat(beat)["deadman"]["expired"] is True
-        assert D[C.D_HB_ARMED] == 1.0 and D[C.D_HB_DEADLINE] == deadline
-    D[C.D_HB_ARMED] = 0.0  # the cycle latched the fault and disarmed: a new arm starts afresh
-    assert daemon._heartbeat(arm)["deadman"]["expired"] is False and D[C.D_HB_DEADLINE] > daemon.now()
+        assert D[ST.D_HB_ARMED] == 1.0 and D[ST.D_HB_DEADLINE] == deadline
+    D[ST.D_HB_ARMED] = 0.0  # the cycle latched the fault and disarmed: a new arm starts afresh
+    assert daemon._heartbeat(arm)["deadman"]["expired"] is False and D[ST.D_HB_DEADLINE] > daemon.now()
     daemon.builder.stop()
 
 

@@ -20,6 +20,8 @@ from model.interaction import interaction_preset, pack_interaction
 from model.params import DEFAULT_PARAMS
 from rt_core import control, effort
 from rt_core import cycle as C
+from rt_core import mailbox as MB
+from rt_core import safety as SF
 from rt_core.dfk import covariance_matrix
 from rt_core.telemetry import T_FP1, T_FX, T_QTRUE1, T_TAUP1
 
@@ -129,7 +131,7 @@ def test_bad_effort_settings_are_refused():
                 {"equaliser_damping": float("inf")}, {"equaliser_frequency": "70"}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             effort.EffortConfig(**bad)
-    buffers = C.RtBuffers(DEFAULT_PARAMS, control.ControllerConfig(), C.SafetyConfig())
+    buffers = C.RtBuffers(DEFAULT_PARAMS, control.ControllerConfig(), SF.SafetyConfig())
     assert buffers.E.shape == (effort.E_SIZE,)
 
 
@@ -156,7 +158,7 @@ def test_identify_from_a_recording_and_the_daemon_config_takes_it(tmp_path, caps
     assert found["gravity_correction1"] == pytest.approx(plant[P_G1] - nominal[P_G1], rel=0.15)
     assert found["gravity_correction2"] == pytest.approx(plant[P_G2] - nominal[P_G2], rel=0.15)
     cfg = parse_config({"effort": found})
-    E = C.RtBuffers(DEFAULT_PARAMS, control.ControllerConfig(), C.SafetyConfig(), effort=cfg.effort).E
+    E = C.RtBuffers(DEFAULT_PARAMS, control.ControllerConfig(), SF.SafetyConfig(), effort=cfg.effort).E
     assert E[effort.E_MODEL + P_G1] == pytest.approx(nominal[P_G1] + found["gravity_correction1"])
     for bad, words in (({"gravity_corection1": 1.0}, "gravity_corection1"),
                        ({"smoothing_bandwidth": -1.0}, "> 0"),
@@ -174,14 +176,14 @@ def test_a_hand_pushing_in_a_hold_and_in_free_drive_is_measured():
 
     loop = Loop("vertical", "none", q0=None)
     loop.step(200)
-    loop.command(C.CMD_ENABLE)
+    loop.command(MB.CMD_ENABLE)
     loop.step(500)
     push = np.array([3.0, -2.0])
     loop.plant.inject_hand_force(push)
     loop.step(1500)
     held = np.array(loop.rows[-500:])[:, T_FP1:T_FP1 + 2]
     np.testing.assert_allclose(held.mean(axis=0), push, atol=0.25)
-    loop.command(C.CMD_FREE_DRIVE_ON)
+    loop.command(MB.CMD_FREE_DRIVE_ON)
     assert loop.mode == MODE_FREE_DRIVE
     loop.step(400)
     moving = np.array(loop.rows[-300:])

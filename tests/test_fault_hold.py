@@ -15,7 +15,9 @@ from hypothesis import strategies as st
 from test_cycle import LOOSE, Harness
 
 from model.params import DEFAULT_PARAMS
-from rt_core import cycle as C
+from rt_core import mailbox as MB
+from rt_core import safety as SF
+from rt_core import state as ST
 from rt_core.plant import SENS_FAULT, SENS_Q1
 from rt_core.safety import (
     F_FOLLOWING,
@@ -50,8 +52,8 @@ def test_hold_faults_accepts_only_faults_that_leave_the_robot_trustworthy():
 
 def lose_heartbeat(loop, after_s=0.02):
     """What `heartbeat {deadman: arm}` does, followed by silence: the deadman trips after `after_s`."""
-    loop.b.D[C.D_HB_DEADLINE] = loop.t + after_s
-    loop.b.D[C.D_HB_ARMED] = 1.0
+    loop.b.D[ST.D_HB_DEADLINE] = loop.t + after_s
+    loop.b.D[ST.D_HB_ARMED] = 1.0
 
 
 def run_until(loop, mode, max_cycles):
@@ -89,7 +91,7 @@ def test_a_lost_heartbeat_mid_move_stops_the_vertical_arm_smoothly_and_holds_it(
     lose_heartbeat(loop)
     run_until(loop, MODE_FAULT, 100)
     D = loop.b.D
-    assert int(D[C.D_FAULT]) == F_HEARTBEAT and D[C.D_FAULT_HOLD] == 1.0
+    assert int(D[ST.D_FAULT]) == F_HEARTBEAT and D[ST.D_FAULT_HOLD] == 1.0
     latched = len(loop.rows) - 1
     speed_at_fault = np.abs(loop.rows[latched][T_DQREF1:T_DQREF1 + 2]).max()
     loop.step(2000)
@@ -97,7 +99,7 @@ def test_a_lost_heartbeat_mid_move_stops_the_vertical_arm_smoothly_and_holds_it(
     assert np.all(rows[:, T_MODE] == MODE_FAULT)
     assert np.all(np.abs(rows[:, T_TAU1:T_TAU1 + 2]).max(axis=1) > 0.0)  # torque on from the latch on
     decel = np.abs(rows[:, T_DDQREF1:T_DDQREF1 + 2]).max()
-    stop_cycles = int(D[C.D_STOP_N])
+    stop_cycles = int(D[ST.D_STOP_N])
     assert speed_at_fault > 0.2 and decel <= SafetyConfig().stop_deceleration * 1.001
     assert np.all(rows[stop_cycles + 1:, T_DQREF1:T_DQREF1 + 2] == 0.0)  # then the reference stands
     error = np.abs(rows[:, T_QTRUE1:T_QTRUE1 + 2] - rows[:, T_QREF1:T_QREF1 + 2]).max()
@@ -108,10 +110,10 @@ def test_a_lost_heartbeat_mid_move_stops_the_vertical_arm_smoothly_and_holds_it(
     assert error < 0.01 and drift < 0.001 and fall > 0.005
 
     end = rows[-1, T_QREF1:T_QREF1 + 2].copy()
-    loop.command(C.CMD_RESET)
-    assert loop.mode == MODE_STOPPING and D[C.D_FAULT] == 0.0 and D[C.D_FAULT_HOLD] == 0.0
+    loop.command(MB.CMD_RESET)
+    assert loop.mode == MODE_STOPPING and D[ST.D_FAULT] == 0.0 and D[ST.D_FAULT_HOLD] == 0.0
     loop.step(2)
-    assert loop.mode == MODE_ENABLED and np.array_equal(D[C.D_HOLD:C.D_HOLD + 2], end)
+    assert loop.mode == MODE_ENABLED and np.array_equal(D[ST.D_HOLD:ST.D_HOLD + 2], end)
     loop.step(500)
     assert np.abs(np.array(loop.rows[-500:])[:, T_QTRUE1:T_QTRUE1 + 2] - end).max() < 0.005
 
@@ -125,17 +127,17 @@ def test_by_default_a_lost_heartbeat_is_a_category_1_stop_smooth_stop_then_brake
     lose_heartbeat(loop)
     run_until(loop, MODE_FAULT, 100)
     D = loop.b.D
-    assert int(D[C.D_FAULT]) == F_HEARTBEAT and D[C.D_FAULT_HOLD] == 1.0 and D[C.D_FAULT_CAT1] == 1.0
+    assert int(D[ST.D_FAULT]) == F_HEARTBEAT and D[ST.D_FAULT_HOLD] == 1.0 and D[ST.D_FAULT_CAT1] == 1.0
     latched = len(loop.rows) - 1
-    stop_cycles = int(D[C.D_STOP_N])
-    loop.step(stop_cycles + int(loop.b.L[C.L_BRAKE_ENG_N]) + 1000)
+    stop_cycles = int(D[ST.D_STOP_N])
+    loop.step(stop_cycles + int(loop.b.L[SF.L_BRAKE_ENG_N]) + 1000)
     rows = np.array(loop.rows[latched:])
     on = np.abs(rows[:, T_TAU1:T_TAU1 + 2]).max(axis=1) > 0.0
     torque_cycles = int(np.argmin(on))  # torque on from the latch until the brakes had clamped
     assert np.all(on[:torque_cycles]) and not np.any(on[torque_cycles:])
     engage = round(DEFAULT_PARAMS.joint1.brake_engage_time / 1e-3)  # the plant reports them clamped
     assert stop_cycles + engage - 2 <= torque_cycles <= stop_cycles + engage + 2
-    assert D[C.D_FAULT_HOLD] == 0.0 and D[C.D_BRAKE_PHASE] == C.BRAKE_ENGAGED_PHASE
+    assert D[ST.D_FAULT_HOLD] == 0.0 and D[ST.D_BRAKE_PHASE] == ST.BRAKE_ENGAGED_PHASE
     assert np.abs(rows[:, T_DDQREF1:T_DDQREF1 + 2]).max() <= SafetyConfig().stop_deceleration * 1.001
     settled = rows[torque_cycles:, T_QTRUE1:T_QTRUE1 + 2]
     error = np.abs(rows[:stop_cycles, T_QTRUE1:T_QTRUE1 + 2] - rows[:stop_cycles, T_QREF1:T_QREF1 + 2]).max()
@@ -143,8 +145,8 @@ def test_by_default_a_lost_heartbeat_is_a_category_1_stop_smooth_stop_then_brake
           f"rad of the stop), torque off after {torque_cycles} cycles, drift on the brakes "
           f"{np.ptp(settled, axis=0).max():.5f} rad")
     assert error < 0.01 and np.ptp(settled, axis=0).max() < 1e-5  # micro-radians as the brakes take over
-    loop.command(C.CMD_RESET)
-    assert loop.mode == MODE_IDLE and D[C.D_FAULT_CAT1] == 0.0
+    loop.command(MB.CMD_RESET)
+    assert loop.mode == MODE_IDLE and D[ST.D_FAULT_CAT1] == 0.0
 
 
 @pytest.mark.slow
@@ -155,19 +157,19 @@ def test_any_other_fault_or_an_estop_during_a_hold_removes_the_torque_in_its_cyc
     lose_heartbeat(loop)
     run_until(loop, MODE_FAULT, 100)
     loop.step(300)
-    assert loop.b.D[C.D_FAULT_HOLD] == 1.0 and np.abs(loop.b.tau).max() > 0.0
+    assert loop.b.D[ST.D_FAULT_HOLD] == 1.0 and np.abs(loop.b.tau).max() > 0.0
     if event == "sensor_nan":
         loop.plant.inject_sensor_fault("nan")
         loop.step()  # the next exchange delivers it
         D = loop.b.D
-        assert int(D[C.D_FAULT]) == F_HEARTBEAT and int(D[C.D_FAULT_SEEN]) >> F_SENSOR_INVALID & 1
+        assert int(D[ST.D_FAULT]) == F_HEARTBEAT and int(D[ST.D_FAULT_SEEN]) >> F_SENSOR_INVALID & 1
         assert loop.mode == MODE_FAULT
     else:
-        loop.b.D[C.D_ESTOP_REQ] = 1.0
+        loop.b.D[ST.D_ESTOP_REQ] = 1.0
         loop.step()
         assert loop.mode == MODE_ESTOP
     last = loop.rows[-1]
-    assert loop.b.D[C.D_FAULT_HOLD] == 0.0 and np.all(loop.b.tau == 0.0)
+    assert loop.b.D[ST.D_FAULT_HOLD] == 0.0 and np.all(loop.b.tau == 0.0)
     assert np.all(last[T_TAU1:T_TAU1 + 2] == 0.0)  # in the very cycle the event arrived
     assert np.abs(loop.rows[-2][T_TAU1:T_TAU1 + 2]).max() > 0.0  # and not before
 
@@ -182,16 +184,16 @@ def test_a_following_error_is_held_while_it_lasts_and_reset_once_it_is_gone():
     into_move(loop, 0.0)
     run_until(loop, MODE_FAULT, 1000)
     D = loop.b.D
-    assert int(D[C.D_FAULT]) == F_FOLLOWING and D[C.D_FAULT_HOLD] == 1.0
+    assert int(D[ST.D_FAULT]) == F_FOLLOWING and D[ST.D_FAULT_HOLD] == 1.0
     tripping = 0
     for _ in range(1000):
         loop.step()
         assert loop.mode == MODE_FAULT and np.abs(loop.b.tau).max() > 0.0  # held throughout
-        tripping += int(D[C.D_ACTIVE]) == 1 << F_FOLLOWING
+        tripping += int(D[ST.D_ACTIVE]) == 1 << F_FOLLOWING
     print(f"\n[hold] following error held; it went on tripping in {tripping} cycles of the hold")
-    assert tripping > 0 and D[C.D_FAULT_HOLD] == 1.0 and int(D[C.D_ACTIVE]) == 0
-    loop.command(C.CMD_RESET)
-    loop.step(int(D[C.D_STOP_N]) + 2)
+    assert tripping > 0 and D[ST.D_FAULT_HOLD] == 1.0 and int(D[ST.D_ACTIVE]) == 0
+    loop.command(MB.CMD_RESET)
+    loop.step(int(D[ST.D_STOP_N]) + 2)
     assert loop.mode == MODE_ENABLED
 
 
@@ -214,31 +216,31 @@ def test_whatever_happens_a_hold_keeps_torque_only_for_held_faults_and_no_fault_
     for event, cycles in events:
         reset_ok = False
         if event == "deadman":
-            D[C.D_HB_DEADLINE], D[C.D_HB_ARMED] = h.t - 1e-3, 1.0
+            D[ST.D_HB_DEADLINE], D[ST.D_HB_ARMED] = h.t - 1e-3, 1.0
         elif event == "plant_fault":
             h.override[SENS_FAULT] = 2.0
         elif event == "sensor_nan":
             h.override[SENS_Q1] = math.nan
         elif event == "estop":
-            D[C.D_ESTOP_REQ] = 1.0
+            D[ST.D_ESTOP_REQ] = 1.0
         elif event in ("reset", "enable"):
-            cid = h.b.post(C.CMD_RESET if event == "reset" else C.CMD_ENABLE)
+            cid = h.b.post(MB.CMD_RESET if event == "reset" else MB.CMD_ENABLE)
         for k in range(cycles + 1):
-            record, estop_req = D[C.D_FAULT], D[C.D_ESTOP_REQ]
+            record, estop_req = D[ST.D_FAULT], D[ST.D_ESTOP_REQ]
             h.step()
             if k == 0 and event in ("reset", "enable"):
                 ack = h.b.ack(cid)
                 reset_ok = event == "reset" and ack is not None and ack.ok
             h.override.clear()  # a plant fault or a NaN reading lasts one cycle
             mode, tau = h.mode, h.b.tau
-            seen = int(D[C.D_FAULT_SEEN])
+            seen = int(D[ST.D_FAULT_SEEN])
             if reset_ok and k == 0:
                 note(f"reset to {MODE_NAMES[mode]}")
                 dropped = False
-                assert D[C.D_FAULT] == 0.0
+                assert D[ST.D_FAULT] == 0.0
                 assert mode == MODE_IDLE or (mode == MODE_STOPPING and np.any(tau != 0.0))  # a hold goes on
             elif record:
-                assert D[C.D_FAULT] == record  # the first fault is kept until an accepted reset
+                assert D[ST.D_FAULT] == record  # the first fault is kept until an accepted reset
             if estop_req:
                 assert mode == MODE_ESTOP and np.all(tau == 0.0)
             dropped = dropped or bool(seen & ~held) or mode == MODE_ESTOP
@@ -246,4 +248,4 @@ def test_whatever_happens_a_hold_keeps_torque_only_for_held_faults_and_no_fault_
                 assert np.all(tau == 0.0), (event, k, mode, seen)
             if mode == MODE_FAULT and np.any(tau != 0.0):
                 note("held")
-                assert D[C.D_FAULT_HOLD] == 1.0 and int(D[C.D_FAULT]) == F_HEARTBEAT and not seen & ~held
+                assert D[ST.D_FAULT_HOLD] == 1.0 and int(D[ST.D_FAULT]) == F_HEARTBEAT and not seen & ~held

@@ -7,7 +7,8 @@ import pytest
 from closed_loop import Loop
 
 from model.arm import rest_pose
-from rt_core import cycle as C
+from rt_core import mailbox as MB
+from rt_core import state as ST
 from rt_core.plant import SENS_TRUE_DQ1
 from rt_core.telemetry import T_QREF1, T_QTRUE1
 from wire.state import MODE_ENABLED, MODE_ESTOP, MODE_IDLE, MODE_RUNNING
@@ -25,7 +26,7 @@ def run_to_end(loop, task="simple"):
     table = loop.start(task)
     first = len(loop.rows)
     loop.step(len(table) + 5)
-    assert loop.mode == MODE_ENABLED and loop.b.D[C.D_TASK] == 0.0
+    assert loop.mode == MODE_ENABLED and loop.b.D[ST.D_TASK] == 0.0
     rows = np.array(loop.rows[first:])
     return np.abs(rows[:, T_QTRUE1:T_QTRUE1 + 2] - rows[:, T_QREF1:T_QREF1 + 2]).max()
 
@@ -37,7 +38,7 @@ def estop_mid_task(loop, after_s):
     loop.step(int(after_s / CYCLE))
     assert loop.mode == MODE_RUNNING
     at_estop = true_q(loop, -1)[0]
-    loop.b.D[C.D_ESTOP_REQ] = 1.0
+    loop.b.D[ST.D_ESTOP_REQ] = 1.0
     loop.step()
     assert loop.mode == MODE_ESTOP and np.all(loop.b.tau == 0.0)
     while np.abs(loop.b.sens[SENS_TRUE_DQ1:SENS_TRUE_DQ1 + 2]).max() > 0.0:
@@ -62,7 +63,7 @@ def test_a_fresh_default_machine_survives_three_estops_in_a_row():
         coast, drift = estop_mid_task(loop, after_s)
         coasts.append(coast)
         drifts.append(drift)
-        loop.command(C.CMD_RESET)
+        loop.command(MB.CMD_RESET)
         assert loop.mode == MODE_IDLE
         errors.append(run_to_end(loop))  # from wherever the e-stop left the arm: via the approach
     print(f"\n[first hour] IDLE 10 s: {idle_motion:.6f} rad; e-stops coasted "
@@ -93,7 +94,7 @@ def test_a_task_starts_from_reachable_poses_via_its_approach():
         table = loop.start("simple", SHORT)
         first = len(loop.rows)
         loop.step(len(table) + 5)
-        assert loop.mode == MODE_ENABLED and loop.b.D[C.D_TASK] == 0.0, what
+        assert loop.mode == MODE_ENABLED and loop.b.D[ST.D_TASK] == 0.0, what
         q = true_q(loop, first)
         below = np.maximum(r.ws_y_min - np.array([forward_kinematics(x)[1] for x in q[::50]]), 0.0)
         err = np.abs(q - np.array(loop.rows[first:])[:, T_QREF1:T_QREF1 + 2]).max()
@@ -113,12 +114,12 @@ def test_an_arm_outside_its_soft_limits_comes_back_with_the_recovery_commands():
     q0 = (1.75, 1.0)
     loop = Loop("vertical", "none", q0=q0)
     loop.step(200)
-    cid = loop.b.post(C.CMD_ENABLE)
+    cid = loop.b.post(MB.CMD_ENABLE)
     loop.step()
     ack = loop.b.ack(cid)
-    assert (ack.code, ack.reason, ack.joint) == (C.ACK_REJECTED, C.R_OUT_OF_LIMITS, 1)
-    loop.command(C.CMD_ENABLE, 1.0)  # enable --recovery
-    assert loop.mode == MODE_ENABLED and loop.b.D[C.D_RECOVERY] == 1.0
+    assert (ack.code, ack.reason, ack.joint) == (MB.ACK_REJECTED, MB.R_OUT_OF_LIMITS, 1)
+    loop.command(MB.CMD_ENABLE, 1.0)  # enable --recovery
+    assert loop.mode == MODE_ENABLED and loop.b.D[ST.D_RECOVERY] == 1.0
     loop.step(300)
     q_hat = loop.b.out[4:6].copy()
     try:
@@ -129,14 +130,14 @@ def test_an_arm_outside_its_soft_limits_comes_back_with_the_recovery_commands():
     inward = plan_jog(q_hat, "q1", -0.05, loop.params)  # a jog back is fine
     assert inward.q[-1, 0] < q_hat[0]
     traj = plan_home(q_hat, loop.params)
-    loop.command(C.CMD_START, loop.b.stage_task(traj.ref_array()), 0.0)
+    loop.command(MB.CMD_START, loop.b.stage_task(traj.ref_array()), 0.0)
     first = len(loop.rows)
     bounds = []
     for _ in range(len(traj) + 100):  # a move ends with a short smooth stop (its end speed is ~1e-16)
         loop.step()
-        if loop.b.D[C.D_RECOVERY]:
-            bounds.append(loop.b.D[C.D_QHI])
-    assert loop.mode == MODE_ENABLED and loop.b.D[C.D_RECOVERY] == 0.0
+        if loop.b.D[ST.D_RECOVERY]:
+            bounds.append(loop.b.D[ST.D_QHI])
+    assert loop.mode == MODE_ENABLED and loop.b.D[ST.D_RECOVERY] == 0.0
     assert np.all(np.diff(bounds) <= 0.0) and bounds[0] <= q0[0] + loop.b.L[L_REC_MARGIN] + 1e-3
     assert np.abs(true_q(loop, -1)[0] - rest_pose()).max() < 2e-3
     assert true_q(loop, first)[:, 0].max() <= q0[0] + 1e-3  # it never went further out
@@ -144,7 +145,7 @@ def test_an_arm_outside_its_soft_limits_comes_back_with_the_recovery_commands():
     # and the cycle enforces it on its own: enabled in recovery, the arm pushed outward trips at the bound
     loop = Loop("vertical", "none", q0=q0)
     loop.step(200)
-    loop.command(C.CMD_ENABLE, 1.0)
+    loop.command(MB.CMD_ENABLE, 1.0)
     loop.step(100)
     loop.plant.inject_disturbance([40.0, 0.0])  # a hard push outward, beyond what the hold can resist
     for _ in range(2000):
@@ -152,8 +153,8 @@ def test_an_arm_outside_its_soft_limits_comes_back_with_the_recovery_commands():
         if loop.mode != MODE_ENABLED:
             break
     D = loop.b.D
-    assert int(D[C.D_FAULT]) == F_JOINT_LIMIT and D[C.D_FAULT_VALUE] > loop.b.L[L_QMAX]
-    assert D[C.D_FAULT_VALUE] <= q0[0] + loop.b.L[L_REC_MARGIN] + 0.01
+    assert int(D[ST.D_FAULT]) == F_JOINT_LIMIT and D[ST.D_FAULT_VALUE] > loop.b.L[L_QMAX]
+    assert D[ST.D_FAULT_VALUE] <= q0[0] + loop.b.L[L_REC_MARGIN] + 0.01
 
 
 def _wait_ended(d, timeout=30.0):
@@ -232,9 +233,9 @@ def free_drive(loop):
     from wire.state import MODE_FREE_DRIVE
 
     loop.step(200)
-    loop.command(C.CMD_ENABLE)
+    loop.command(MB.CMD_ENABLE)
     loop.step(300)
-    loop.command(C.CMD_FREE_DRIVE_ON)
+    loop.command(MB.CMD_FREE_DRIVE_ON)
     assert loop.mode == MODE_FREE_DRIVE
 
 
@@ -270,7 +271,7 @@ def test_free_drive_holds_gravity_yields_to_a_hand_and_keeps_the_limits():
         speeds.append(np.abs(loop.b.sens[SENS_TRUE_DQ1:SENS_TRUE_DQ1 + 2]).max())
     loop.plant.inject_hand_force(None)
     loop.step(2000)
-    assert loop.mode == MODE_FREE_DRIVE and loop.b.D[C.D_FAULT] == 0.0
+    assert loop.mode == MODE_FREE_DRIVE and loop.b.D[ST.D_FAULT] == 0.0
     limit = SafetyConfig().free_drive_speed
     print(f"\n[free-drive] sag at rest over 3 s {sag * 1e3:.3f} mrad; 5 N for 1 s moved the handle "
           f"{np.hypot(*moved) * 1e3:.0f} mm; pushed down with 5 N the handle rests at {resting * 1e3:.1f} "
@@ -281,7 +282,7 @@ def test_free_drive_holds_gravity_yields_to_a_hand_and_keeps_the_limits():
     floor = DEFAULT_PARAMS.robot.ws_y_min
     assert floor - 0.0015 < resting < floor and lowest > floor - 0.005  # 5 N / 5000 N/m = 1 mm
     assert max(speeds) < limit + 0.4  # a soft limit: a strong damper above it (the hard one is 3 rad/s)
-    loop.command(C.CMD_FREE_DRIVE_OFF)
+    loop.command(MB.CMD_FREE_DRIVE_OFF)
     loop.step(500)
     assert loop.mode == MODE_ENABLED
 
@@ -301,7 +302,7 @@ def teach(loop, seconds=3.0, peak=5.0):
     loop.plant.inject_hand_force(None)
     loop.step(1500)  # the damping brings it to rest
     rows = np.array(loop.rows[first:])
-    loop.command(C.CMD_FREE_DRIVE_OFF)
+    loop.command(MB.CMD_FREE_DRIVE_OFF)
     return rows[:, T_T], rows[:, T_Q1:T_Q1 + 2], rows[:, T_QTRUE1:T_QTRUE1 + 2]
 
 
@@ -312,12 +313,12 @@ def replay(loop, spec):
 
     if loop.mode == MODE_IDLE:
         loop.step(200)
-        loop.command(C.CMD_ENABLE)
+        loop.command(MB.CMD_ENABLE)
         loop.step(300)
     table = build_task(spec["task"], spec["params"], loop.params, loop.b.out[4:6].copy())
     phase = table.phases[-1]
     assert phase.name == "replay" and table.phases[0].name in ("approach", "replay")  # none if there
-    loop.command(C.CMD_START, loop.b.stage_task(table.ref_array()), 0.0)
+    loop.command(MB.CMD_START, loop.b.stage_task(table.ref_array()), 0.0)
     first = len(loop.rows)
     loop.step(len(table) + 100)
     assert loop.mode == MODE_ENABLED
@@ -343,10 +344,10 @@ def test_a_taught_motion_replays_as_it_was_taught(seconds, peak):
     spec = task_spec(t, measured)
     assert spec["task"] == "replay" and len(spec["params"]["points"]) == int((t[-1] - t[0]) / 0.02) + 1
     first, path = replay(loop, spec)  # from where the teaching ended
-    loop.command(C.CMD_DISABLE)
+    loop.command(MB.CMD_DISABLE)
     loop.step(50)
     loop.plant.reposition(rest_pose())
-    loop.b.D[C.D_EST_INIT] = 0.0
+    loop.b.D[ST.D_EST_INIT] = 0.0
     second, _ = replay(loop, spec)  # from the rest pose
     n = min(len(first), len(second), len(taught))
     moving = np.abs(np.gradient(taught[:n], CYCLE, axis=0)).max(axis=1) > rpc / spec["params"]["sample_time"]

@@ -188,6 +188,7 @@ def test_sim_runs_the_daemon_loop_on_the_virtual_plant_to_the_bit(fidelity):
     from itbot.sim import HOLD_BEFORE_START, LOG_DQHAT, LOG_MODE, LOG_QHAT, LOG_SAT, LOG_TAUH
     from model.params import DEFAULT_PARAMS, with_overrides
     from rt_core import cycle as C
+    from rt_core import mailbox as MB
     from rt_core.control import O_DQHAT
     from rt_core.safety import L_ALIVE_N, L_HOLD_SPEED, L_SETTLE_N, SafetyConfig
     from rt_core.telemetry import T_DQHAT1, T_MODE, T_QHAT1, T_QREF1, T_QTRUE1, T_TAU1, T_TAUP1
@@ -220,11 +221,11 @@ def test_sim_runs_the_daemon_loop_on_the_virtual_plant_to_the_bit(fidelity):
     loop.step(int(max(b.L[L_SETTLE_N], b.L[L_ALIVE_N])) + 1)
     while np.abs(b.out[O_DQHAT:O_DQHAT + 2]).max() > b.L[L_HOLD_SPEED]:
         loop.step()
-    until_ack(C.CMD_ENABLE)
+    until_ack(MB.CMD_ENABLE)
     assert loop.mode == MODE_ENABLED
     loop.step(round(HOLD_BEFORE_START / DEFAULT_PARAMS.timing.rt_dt))
     table = reference(sc, 1.5, DEFAULT_PARAMS).ref_array()
-    until_ack(C.CMD_START, b.stage_task(table), 0.0)
+    until_ack(MB.CMD_START, b.stage_task(table), 0.0)
     loop.plant.emulation.patient_joins()
     first = len(loop.rows)
     loop.step(len(sim_run.log))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from closed_loop import Loop, run_to_fault
 
-from rt_core import cycle as C
+from rt_core import state as ST
 from rt_core.safety import F_SENSOR_STUCK, F_SPEED_MISMATCH, FAULT_NAMES, SafetyConfig, fault_message
 from rt_core.telemetry import T_DQREF1
 from wire.state import MODE_ENABLED, MODE_FAULT, MODE_RUNNING
@@ -27,10 +27,10 @@ def test_a_healthy_arm_with_the_strongest_patient_preset_trips_neither_check(mou
     for _ in range(len(table) + 200):
         loop.step()
         D = loop.b.D
-        assert loop.mode != MODE_FAULT, fault_message(int(D[C.D_FAULT]), int(D[C.D_FAULT_JOINT]),
-                                                      D[C.D_FAULT_VALUE], D[C.D_FAULT_LIMIT])
-        travel = max(travel, D[C.D_STILL_TRAVEL], D[C.D_STILL_TRAVEL + 1])
-        excess = max(excess, D[C.D_EMF_POS:C.D_EMF_NEG + 2].max())
+        assert loop.mode != MODE_FAULT, fault_message(int(D[ST.D_FAULT]), int(D[ST.D_FAULT_JOINT]),
+                                                      D[ST.D_FAULT_VALUE], D[ST.D_FAULT_LIMIT])
+        travel = max(travel, D[ST.D_STILL_TRAVEL], D[ST.D_STILL_TRAVEL + 1])
+        excess = max(excess, D[ST.D_EMF_POS:ST.D_EMF_NEG + 2].max())
     assert loop.mode == MODE_ENABLED
     safety = SafetyConfig()
     print(f"\n[stuck] {mounting}, R x{resistance_scale}: largest travel with an unchanged reading "
@@ -50,7 +50,7 @@ def test_a_sensor_frozen_mid_move_is_caught_before_the_arm_is_far_off(mounting, 
     assert loop.mode == MODE_RUNNING
     loop.plant.inject_sensor_fault("freeze")
     cycles, true_error = run_to_fault(loop, 200)
-    code = int(loop.b.D[C.D_FAULT])
+    code = int(loop.b.D[ST.D_FAULT])
     assert code in (F_SENSOR_STUCK, F_SPEED_MISMATCH), FAULT_NAMES[code]
     print(f"\n[stuck] {mounting}/{interaction} frozen {into_move} s into the move: {FAULT_NAMES[code]} after "
           f"{cycles} cycles, real arm at most {true_error:.4f} rad from the reference")
@@ -74,7 +74,7 @@ def test_a_sensor_frozen_while_the_reference_stands_still_trips_speed_mismatch(m
     rows = np.array(loop.rows[first:])
     assert np.all(rows[:, T_DQREF1:T_DQREF1 + 2] == 0.0)  # the reference stood still throughout
     D = loop.b.D
-    assert int(D[C.D_FAULT]) == F_SPEED_MISMATCH, FAULT_NAMES[int(D[C.D_FAULT])]
+    assert int(D[ST.D_FAULT]) == F_SPEED_MISMATCH, FAULT_NAMES[int(D[ST.D_FAULT])]
     print(f"\n[stuck] {mounting}/{interaction} frozen in a dwell: SPEED_MISMATCH after {cycles} cycles, real "
           f"arm at most {true_error:.4f} rad from the reference")
     assert true_error < 0.1

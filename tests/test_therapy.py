@@ -14,6 +14,8 @@ from closed_loop import Loop
 from hmi.session import Session, session_metrics
 from model.interaction import interaction_preset, pack_interaction
 from rt_core import cycle as C
+from rt_core import mailbox as MB
+from rt_core import state as ST
 from rt_core.control import ControllerConfig
 from rt_core.safety import SafetyConfig
 from rt_core.tasks import build_task
@@ -37,13 +39,13 @@ def _start_with_patient(loop, patient, mode, **settings):
     with the cue in step with the task's first reach (after its approach); returns the row index of
     that reach."""
     loop.step(200)
-    loop.command(C.CMD_ENABLE)
+    loop.command(MB.CMD_ENABLE)
     loop.step(300)
     q = loop.b.row[T_QHAT1:T_QHAT1 + 2].copy()
     task = build_task("repetitive", {"cycles": REPETITIONS}, loop.params, q)
     serial = loop.b.stage_task(task.ref_array())
     loop.b.stage_therapy(loop.b.therapy.settings(mode, **settings), with_start=True)
-    loop.command(C.CMD_START, serial, 0.0)
+    loop.command(MB.CMD_START, serial, 0.0)
     approach = task.phases[1].start
     emulation = loop.plant.emulation  # the hand joins now, its cue timed from here
     emulation.I = pack_interaction(interaction_preset(patient, cue_start=approach * 1e-3))
@@ -68,7 +70,7 @@ def _session_run(patient, mode):
                 _field(rows, "dq_hat"), _field(rows, "x"), _field(rows, "x_ref"), _field(rows, "tau_patient"),
                 _field(rows, "f_patient"))
     m = session_metrics(s)
-    return {"end_mode": loop.mode, "fault": int(loop.b.D[C.D_FAULT]), "metrics": m,
+    return {"end_mode": loop.mode, "fault": int(loop.b.D[ST.D_FAULT]), "metrics": m,
             "shares": [r["robot_share_pct"] for r in m["per_repetition"]],
             "max_error": float(np.nanmax(rows[:, STATE_OFFSETS["handle_error"]])),
             "assistance": rows[:, STATE_OFFSETS["assistance"]], "therapy": rows[:, STATE_OFFSETS["therapy"]],
@@ -173,7 +175,7 @@ def _switch_effects(instant=False):
         if instant:
             loop.b.TH[TH_STEP] = 1.0
         loop.b.stage_therapy(CONFIG.settings(mode))
-        loop.command(C.CMD_THERAPY)
+        loop.command(MB.CMD_THERAPY)
         assert loop.mode == MODE_RUNNING
         twin.step()
         loop.step(299)
@@ -238,7 +240,7 @@ def _allocations(mode, switch_to):
         before = rtsys.get_allocation_stats().alloc
         loop.step(200)
         loop.b.stage_therapy(CONFIG.settings(switch_to))
-        loop.command(C.CMD_THERAPY)
+        loop.command(MB.CMD_THERAPY)
         loop.step(199)
         return rtsys.get_allocation_stats().alloc - before
     finally:
@@ -257,7 +259,7 @@ def test_passive_mode_hands_the_law_the_task_reference_bit_for_bit():
     for _ in range(300):
         loop.step()
         D = loop.b.D
-        assert np.array_equal(D[C.D_LAW:C.D_LAW + 6], D[C.D_REF:C.D_REF + 6])
+        assert np.array_equal(D[ST.D_LAW:ST.D_LAW + 6], D[ST.D_REF:ST.D_REF + 6])
 
 
 def test_a_mode_request_is_refused_where_it_is_not_allowed_and_changes_nothing():
@@ -265,20 +267,20 @@ def test_a_mode_request_is_refused_where_it_is_not_allowed_and_changes_nothing()
     FAULT, ESTOP) it answers INVALID_STATE and the mode in force stays."""
     loop = _loop()
     loop.step(200)
-    loop.command(C.CMD_ENABLE)
+    loop.command(MB.CMD_ENABLE)
     loop.step(300)
-    loop.command(C.CMD_FREE_DRIVE_ON)
+    loop.command(MB.CMD_FREE_DRIVE_ON)
     assert loop.mode == MODE_FREE_DRIVE
     loop.b.stage_therapy(CONFIG.settings("assist"))
-    cid = loop.b.post(C.CMD_THERAPY)
+    cid = loop.b.post(MB.CMD_THERAPY)
     loop.step()
-    assert loop.b.ack(cid).code == C.ACK_INVALID_STATE
-    assert loop.b.D[C.D_THERAPY] == TH_PASSIVE and loop.mode == MODE_FREE_DRIVE
-    loop.command(C.CMD_FREE_DRIVE_OFF)
+    assert loop.b.ack(cid).code == MB.ACK_INVALID_STATE
+    assert loop.b.D[ST.D_THERAPY] == TH_PASSIVE and loop.mode == MODE_FREE_DRIVE
+    loop.command(MB.CMD_FREE_DRIVE_OFF)
     loop.b.stage_therapy(CONFIG.settings("resistive", damping=10.0, force=1.0))
-    loop.command(C.CMD_THERAPY)
-    assert loop.b.D[C.D_THERAPY] == TH_RESISTIVE
-    assert list(loop.b.D[C.D_THERAPY + 2:C.D_THERAPY + 4]) == [10, 1]
+    loop.command(MB.CMD_THERAPY)
+    assert loop.b.D[ST.D_THERAPY] == TH_RESISTIVE
+    assert list(loop.b.D[ST.D_THERAPY + 2:ST.D_THERAPY + 4]) == [10, 1]
 
 
 @pytest.mark.parametrize("request_, message", [
@@ -390,11 +392,11 @@ def test_a_fault_or_an_estop_in_assist_keeps_the_safety_path_of_passive_tracking
     loop.step(3000)
     assert loop.mode == MODE_RUNNING and loop.b.row[STATE_OFFSETS["assistance"]] < 0.9
     D = loop.b.D
-    D[C.D_HB_ARMED], D[C.D_HB_DEADLINE] = 1.0, loop.t - 1.0  # the deadman expired
+    D[ST.D_HB_ARMED], D[ST.D_HB_DEADLINE] = 1.0, loop.t - 1.0  # the deadman expired
     first = len(loop.rows)
     loop.step(1500)
     rows = np.array(loop.rows[first:])
-    assert D[C.D_FAULT] == F_HEARTBEAT and loop.mode == MODE_FAULT
+    assert D[ST.D_FAULT] == F_HEARTBEAT and loop.mode == MODE_FAULT
     a = rows[:, STATE_OFFSETS["assistance"]]
     holding = rows[:, T_TAU1] != 0.0
     ramp = a[1:holding.sum()]  # from the cycle after the latch (that one still ran the task's law)
@@ -405,7 +407,7 @@ def test_a_fault_or_an_estop_in_assist_keeps_the_safety_path_of_passive_tracking
     loop = _loop()
     _start_with_patient(loop, "weak-patient", "assist")
     loop.step(3000)
-    loop.b.D[C.D_ESTOP_REQ] = 1.0
+    loop.b.D[ST.D_ESTOP_REQ] = 1.0
     loop.step()
     assert loop.mode == MODE_ESTOP and np.all(loop.b.tau[:2] == 0.0)
 

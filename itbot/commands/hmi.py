@@ -19,8 +19,8 @@ import signal
 import threading
 from collections.abc import Iterator
 
-DEFAULT_COMMAND_ENDPOINT = "tcp://127.0.0.1:5555"  # wire.protocol's defaults, without importing it here
-DEFAULT_TELEMETRY_ENDPOINT = "tcp://127.0.0.1:5556"
+from wire.protocol import DEFAULT_COMMAND_ENDPOINT, DEFAULT_TELEMETRY_ENDPOINT  # standard library + msgpack
+
 EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_NO_DAEMON, EXIT_IO, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
 
 
