@@ -81,3 +81,38 @@ def test_the_hmi_loads_no_numerics_and_no_lower_tier():
     """The HMI runs on machines without numba: its modules load neither numba nor a tier below `wire`."""
     hmi = "hmi.client, hmi.telemetry, hmi.recording, hmi.schemas, hmi.teach, hmi.units, hmi.session"
     assert loaded_by(hmi, ("numba", "model", "rt_core", "rtd", "fpga_sim", "drivers")) == []
+
+
+def _self_attributes_assigned(node: ast.AST) -> set[str]:
+    """Names X of every `self.X = ...` (plain, annotated, augmented or tuple target) under node."""
+    names = set()
+    for n in ast.walk(node):
+        targets = n.targets if isinstance(n, ast.Assign) else [n.target] if isinstance(
+            n, (ast.AnnAssign, ast.AugAssign)) else []
+        for t in targets:
+            for e in ast.walk(t):
+                if isinstance(e, ast.Attribute) and isinstance(e.value, ast.Name) and e.value.id == "self":
+                    names.add(e.attr)
+    return names
+
+
+def test_the_daemon_state_has_one_owner():
+    """RtDaemon is made of parts (rtd.lifecycle, commands, status, faults); only RtDaemon.__init__
+    creates state: a part that assigned an attribute __init__ does not create would own state of
+    its own, which the next reader could not find in one place."""
+    tree = ast.parse((ROOT / "rtd" / "daemon.py").read_text())
+    daemon = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "RtDaemon")
+    parts = {b.id for b in daemon.bases}
+    assert parts == {"DaemonLifecycle", "DaemonCommands", "DaemonStatus", "DaemonFaults"}
+    init = next(n for n in daemon.body if isinstance(n, ast.FunctionDef) and n.name == "__init__")
+    owned = _self_attributes_assigned(init)
+    assert {"buffers", "plant", "pacer", "_injection", "_handlers"} <= owned
+    found = set()
+    for module in ("lifecycle", "commands", "status", "faults"):
+        for cls in ast.parse((ROOT / "rtd" / f"{module}.py").read_text()).body:
+            if isinstance(cls, ast.ClassDef) and cls.name in parts:
+                found.add(cls.name)
+                assert not any(isinstance(n, ast.FunctionDef) and n.name == "__init__" for n in cls.body)
+                stray = _self_attributes_assigned(cls) - owned
+                assert not stray, f"rtd/{module}.py {cls.name} creates {sorted(stray)}"
+    assert found == parts

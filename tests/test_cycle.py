@@ -900,7 +900,7 @@ def test_the_protocol_expects_the_modes_the_mailbox_accepts():
     """wire.protocol's CommandSpec modes (what clients and the HMI pre-check) are the union of
     CMD_MODES over the mailbox commands each protocol command posts, plus what the daemon answers
     itself; the wire package cannot import rt_core, so this test is where the two statements meet."""
-    from rtd.daemon import DAEMON_ONLY_MODES, MAILBOX_COMMANDS
+    from rtd.commands import DAEMON_ONLY_MODES, MAILBOX_COMMANDS
     from wire.protocol import COMMANDS
     from wire.state import ANY_MODE
 

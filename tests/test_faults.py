@@ -34,7 +34,7 @@ from drivers.can.plant import (
 from drivers.virtual import VirtualPlant
 from hmi.client import Heartbeat
 from hmi.recording import check_continuity, read_recording
-from rtd.daemon import DAEMON_FAULTS
+from rtd.faults import DAEMON_FAULTS
 
 pytestmark = pytest.mark.slow
 

@@ -20,7 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers import PLANTS, plant_class
-from rtd.daemon import DAEMON_FAULTS
+from rtd.faults import DAEMON_FAULTS
 from wire.protocol import COMMANDS, ERROR_CODES, MAX_REQUEST_BYTES, decode_reply
 
 pytestmark = pytest.mark.slow

@@ -196,7 +196,7 @@ def list_backends(args: argparse.Namespace) -> int:
     except PlantError as exc:
         raise CliError(str(exc)) from None
     from drivers import format_fault
-    from rtd.daemon import DAEMON_FAULTS
+    from rtd.faults import DAEMON_FAULTS
 
     own = "\n".join(format_fault(name, f) for name, f in DAEMON_FAULTS.items())
     print(f"{text}\n\nevery plant: the daemon's own faults\n{own}\n\n(ARG? optional, ARG needed; joint 1 or "
