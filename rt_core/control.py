@@ -105,25 +105,45 @@ S_SMOOTH = STATE.offset("smooth")
 S_SIZE = STATE.size
 
 # out: one record per cycle, two entries (joint 1, joint 2) each.
-O_TAU = 0  # saturated joint torque (N m)
-O_IREF = 2  # motor current setpoints (A, motor sign)
-O_QHAT = 4  # filter's posterior joint angles (rad)
-O_DQHAT = 6  # filter's posterior joint velocities (rad/s)
-O_DHAT = 8  # filter's posterior disturbance accelerations (rad/s^2); compensated only by fbc_dfk
-O_VT = 10  # flat input actually applied (rad/s^2)
-O_INNOV = 12  # innovation z - C x_hat- (rad)
-O_SAT = 14  # 1.0 when the joint's torque was limited (or was not finite and was zeroed), else 0.0
-O_TAU_RAW = 16  # torque the law asked for, before saturation (N m)
-O_SIZE = 18
+OUTPUTS = Layout("controller outputs out", (
+    Field("tau", 2, "N*m", "saturated joint torque"),
+    Field("iref", 2, "A", "motor current setpoints (motor sign)"),
+    Field("qhat", 2, "rad", "filter's posterior joint angles"),
+    Field("dqhat", 2, "rad/s", "filter's posterior joint velocities"),
+    Field("dhat", 2, "rad/s^2", "filter's posterior disturbance accelerations; compensated only by fbc_dfk"),
+    Field("vt", 2, "rad/s^2", "flat input actually applied"),
+    Field("innov", 2, "rad", "innovation z - C x_hat-"),
+    Field("sat", 2, "-", "1.0 when the joint's torque was limited (or was not finite and was zeroed), "
+          "else 0.0"),
+    Field("tau_raw", 2, "N*m", "torque the law asked for, before saturation"),
+))
+O_TAU = OUTPUTS.offset("tau")
+O_IREF = OUTPUTS.offset("iref")
+O_QHAT = OUTPUTS.offset("qhat")
+O_DQHAT = OUTPUTS.offset("dqhat")
+O_DHAT = OUTPUTS.offset("dhat")
+O_VT = OUTPUTS.offset("vt")
+O_INNOV = OUTPUTS.offset("innov")
+O_SAT = OUTPUTS.offset("sat")
+O_TAU_RAW = OUTPUTS.offset("tau_raw")
+O_SIZE = OUTPUTS.size
 
 # q_meas: the measurement record, two entries (joint 1, joint 2) each. "counts" reads Z_Q alone (so a
 # float64[2] of angles will do); "edges" and force_comp read the rest too (float64[Z_SIZE]).
-Z_Q = 0  # angle from the count: the middle of its bin (rad); the bin is Z_Q +- K_RES / 2
-Z_EDGE = 2  # angle of the last hall edge in the period (rad): the count boundary it crossed; NaN: none
-Z_AGE = 4  # how long before the sample that edge was crossed (s); NaN with Z_EDGE
-Z_FX = 6  # handle force sensor, base frame (N): the human's push, cancelled when force_comp
-Z_FY = 7
-Z_SIZE = 8
+MEASUREMENT_RECORD = Layout("controller measurement record z", (
+    Field("q", 2, "rad", "angle from the count: the middle of its bin; the bin is Z_Q +- K_RES / 2"),
+    Field("edge", 2, "rad", "angle of the last hall edge in the period: the count boundary it crossed; "
+          "NaN: none"),
+    Field("age", 2, "s", "how long before the sample that edge was crossed; NaN with Z_EDGE"),
+    Field("fx", 1, "N", "handle force sensor, base frame: the human's push, cancelled when force_comp"),
+    Field("fy", 1, "N", "as fx, y"),
+))
+Z_Q = MEASUREMENT_RECORD.offset("q")
+Z_EDGE = MEASUREMENT_RECORD.offset("edge")
+Z_AGE = MEASUREMENT_RECORD.offset("age")
+Z_FX = MEASUREMENT_RECORD.offset("fx")
+Z_FY = MEASUREMENT_RECORD.offset("fy")
+Z_SIZE = MEASUREMENT_RECORD.size
 
 
 class ControllerConfigError(ValueError):

@@ -39,6 +39,7 @@ from model.jit import njit
 from model.params import DEFAULT_PARAMS, ItbotParams, param_field
 from rt_core.control import O_DHAT, O_DQHAT, O_QHAT, O_TAU, O_VT, control_step
 from rt_core.dfk import S_P
+from wire.layout import Field, Layout
 
 # E: constants of the estimate.
 E_MODEL = 0  # P_SIZE entries: the model the estimate inverts (model.arm layout)
@@ -51,17 +52,28 @@ E_DETMIN = E_EQ + 5  # |det J| below which the handle force is not reported (m^2
 E_SIZE = E_DETMIN + 1
 
 # W: state of the equaliser and the smoothing stage (per joint) and whether they are seeded.
-W_EQ = 0  # 4: the equaliser's two states (transposed direct form II) of joint 1, then joint 2 (N m)
-W_SMOOTH = 4  # 2: the first-order stage = the reported joint torque (N m)
-W_SEEDED = 6  # 1 once the stages hold a value
-W_SIZE = 7
+EFFORT_STATE = Layout("patient-effort smoothing state W", (
+    Field("eq", 4, "N*m", "the equaliser's two states (transposed direct form II) of joint 1, then joint 2"),
+    Field("smooth", 2, "N*m", "the first-order stage = the reported joint torque"),
+    Field("seeded", 1, "-", "1 once the stages hold a value"),
+))
+W_EQ = EFFORT_STATE.offset("eq")
+W_SMOOTH = EFFORT_STATE.offset("smooth")
+W_SEEDED = EFFORT_STATE.offset("seeded")
+W_SIZE = EFFORT_STATE.size
 
 # eff (out): one record per cycle.
-EF_TAU = 0  # 2: patient torque per joint, smoothed (N m)
-EF_TAU_SD = 2  # 2: its 1-sigma from the filter covariance (N m)
-EF_F = 4  # 2: handle force, base frame (N); NaN near a singularity
-EF_F_SD = 6  # 2: its 1-sigma (N)
-EF_SIZE = 8
+EFFORT_OUT = Layout("patient-effort estimate EF", (
+    Field("tau", 2, "N*m", "patient torque per joint, smoothed"),
+    Field("tau_sd", 2, "N*m", "its 1-sigma from the filter covariance"),
+    Field("f", 2, "N", "handle force, base frame; NaN near a singularity"),
+    Field("f_sd", 2, "N", "its 1-sigma"),
+))
+EF_TAU = EFFORT_OUT.offset("tau")
+EF_TAU_SD = EFFORT_OUT.offset("tau_sd")
+EF_F = EFFORT_OUT.offset("f")
+EF_F_SD = EFFORT_OUT.offset("f_sd")
+EF_SIZE = EFFORT_OUT.size
 
 
 @dataclass(frozen=True)

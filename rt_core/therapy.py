@@ -51,6 +51,7 @@ import numpy as np
 from model.arm import fk_k, jacobian_k, mass_k, solve_mass_k
 from model.jit import njit
 from model.params import ItbotParams, bounded_field, check_bounded
+from wire.layout import Field, Layout
 
 THERAPY_MODES = ("passive", "assist", "resistive")
 """Mode names by code (`TH_PASSIVE` ...). Free-drive ("free" at the HMI) is the daemon's FREE_DRIVE
@@ -63,24 +64,42 @@ simple and repetitive tasks' paths (measured: 6.46 rad/m). A handle error bound 
 times the bound at a joint, which the following-error check ([safety] following_error) must allow."""
 
 # TH: constants of the law (packed once per configuration).
-TH_FORGET = 0  # f = exp(-dt / forgetting_time): assistance kept per cycle
-TH_GROW = 1  # growth_rate * dt: assistance gained per cycle per bound of excess error
-TH_AMIN = 2  # assistance floor
-TH_STEP = 3  # dt / transfer_time: the largest change of a and r per cycle
-TH_VEPS = 4  # m/s: regularisation speed of the opposing force
-TH_DAMP = 5  # 1/s: viscous damping where the assistance is 0 (flat acceleration per joint speed)
-TH_LEAD = 6  # s: the error is judged this far ahead
-TH_SIZE = 7
+THERAPY_CONSTANTS = Layout("therapy law constants TH", (
+    Field("forget", 1, "-", "f = exp(-dt / forgetting_time): assistance kept per cycle"),
+    Field("grow", 1, "-", "growth_rate * dt: assistance gained per cycle per bound of excess error"),
+    Field("amin", 1, "-", "assistance floor"),
+    Field("step", 1, "-", "dt / transfer_time: the largest change of a and r per cycle"),
+    Field("veps", 1, "m/s", "regularisation speed of the opposing force"),
+    Field("damp", 1, "1/s", "viscous damping where the assistance is 0 (flat acceleration per joint speed)"),
+    Field("lead", 1, "s", "the error is judged this far ahead"),
+))
+TH_FORGET = THERAPY_CONSTANTS.offset("forget")
+TH_GROW = THERAPY_CONSTANTS.offset("grow")
+TH_AMIN = THERAPY_CONSTANTS.offset("amin")
+TH_STEP = THERAPY_CONSTANTS.offset("step")
+TH_VEPS = THERAPY_CONSTANTS.offset("veps")
+TH_DAMP = THERAPY_CONSTANTS.offset("damp")
+TH_LEAD = THERAPY_CONSTANTS.offset("lead")
+TH_SIZE = THERAPY_CONSTANTS.size
 
-# W: the law's state and settings (a slice of the daemon state vector, rt_core.cycle D_THERAPY).
-TW_MODE = 0  # TH_* code in force
-TW_BOUND = 1  # error bound eps (m)
-TW_DAMPING = 2  # B (N s/m), resistive
-TW_FORCE = 3  # F (N), resistive
-TW_ASSIST = 4  # a
-TW_RESIST = 5  # r
-TW_ERROR = 6  # handle error e of the last cycle (m)
-TW_SIZE = 7
+# W: the law's state and settings (a slice of the daemon state vector, rt_core.state D_THERAPY).
+THERAPY_STATE = Layout("therapy law state TW", (
+    Field("mode", 1, "-", "TH_* code in force"),
+    Field("bound", 1, "m", "error bound eps"),
+    Field("damping", 1, "N*s/m", "B, resistive"),
+    Field("force", 1, "N", "F, resistive"),
+    Field("assist", 1, "-", "a"),
+    Field("resist", 1, "-", "r"),
+    Field("error", 1, "m", "handle error e of the last cycle"),
+))
+TW_MODE = THERAPY_STATE.offset("mode")
+TW_BOUND = THERAPY_STATE.offset("bound")
+TW_DAMPING = THERAPY_STATE.offset("damping")
+TW_FORCE = THERAPY_STATE.offset("force")
+TW_ASSIST = THERAPY_STATE.offset("assist")
+TW_RESIST = THERAPY_STATE.offset("resist")
+TW_ERROR = THERAPY_STATE.offset("error")
+TW_SIZE = THERAPY_STATE.size
 
 
 def _bounded(default: float, unit: str, lo: float, hi: float, source: str) -> Any:
