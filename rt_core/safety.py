@@ -22,9 +22,51 @@ from typing import Any
 
 import numpy as np
 
-from model.params import ItbotParams
-from rt_core.plant import FAULT_BRAKE
+from model.jit import njit
+from model.params import ItbotParams, bounded_field, check_field
+from rt_core.control import O_DHAT, O_DQHAT, O_INNOV, O_QHAT, O_SAT, O_TAU_RAW
+from rt_core.plant import (
+    BRAKE_ENGAGED,
+    BRAKE_RELEASED,
+    EFFORT_CURRENT,
+    FAULT_BRAKE,
+    SENS_BRAKE1,
+    SENS_EFFORT1,
+    SENS_EFFORT_KIND,
+    SENS_FAULT,
+    SENS_FRESH,
+    SENS_IMEAN1,
+    SENS_Q1,
+    SENS_STATUS1,
+    SENS_VOLT1,
+    STATUS_FAULT,
+)
+from rt_core.state import (
+    BRAKE_ENGAGING,
+    BRAKE_RELEASING,
+    D_BRAKE_N,
+    D_BRAKE_PHASE,
+    D_EMF_IPREV,
+    D_EMF_NEG,
+    D_EMF_POS,
+    D_EMF_PREV,
+    D_EST_INIT,
+    D_HB_ARMED,
+    D_HB_DEADLINE,
+    D_LIFTED,
+    D_MISS_RUN,
+    D_QHI,
+    D_QLO,
+    D_RECOVERY,
+    D_REF,
+    D_SAT_RUN,
+    D_STALE_RUN,
+    D_STILL_Q,
+    D_STILL_TRAVEL,
+    D_TRIP,
+)
 from rt_core.trajectory import START_TOL
+from wire.layout import Field, Layout
 
 # ------------------------------------------------------------------ fault codes (kernel integers)
 F_NONE = 0
@@ -84,48 +126,103 @@ FAULT_MEANINGS = {
 }
 
 # ------------------------------------------------------------------ limits vector L (read by the kernel)
-L_QMIN = 0  # 2: soft lower joint limits (rad)
-L_QMAX = 2  # 2: soft upper joint limits (rad)
-L_DQMAX = 4  # 2: speed limits (rad/s)
-L_FOLLOW = 6  # 2: following-error limits (rad)
-L_INNOV = 8  # 2: innovation limits (rad)
-L_SAT_N = 10  # cycles of sustained saturation
-L_SILENT_N = 11  # consecutive stale cycles
-L_MISS_N = 12  # consecutive missed deadlines
-L_DT = 13  # RT period (s)
-L_PERIOD_NS = 14  # RT period (ns): a cycle later than this missed its deadline
-L_DECEL = 15  # smooth-stop deceleration limit (rad/s^2)
-L_STOP_MIN = 16  # shortest smooth stop (s)
-L_SETTLE_N = 17  # fresh samples the estimator needs before enable
-L_ALIVE_N = 18  # fresh samples since the plant was last silent that make it "alive" (enable, reset)
-L_START_TOL = 19  # largest distance (rad) between a task's first sample and the estimate at start
-L_HOLD_SPEED = 20  # enable above this speed (rad/s) first stops smoothly
-L_RAMP_N = 21  # cycles over which gain changes are ramped (0 = at once)
-L_HB_TIMEOUT = 22  # deadman timeout (s)
-L_STUCK = 23  # reference travel (rad) with an unchanged reading that means a stuck sensor
-L_EMF_R = 24  # 2: motor terminal resistance (ohm), nominal
-L_EMF_IND = 26  # 2: motor inductance (H)
-L_EMF_K = 28  # 2: back-EMF volts per joint rad/s, DIR N ke
-L_EMF_TOL = 30  # speed difference always tolerated (rad/s, joint)
-L_EMF_RUNC = 31  # relative uncertainty of the resistance: tolerance grows by RUNC R |i| / (N ke)
-L_EMF_TRAVEL = 32  # CUSUM of the speed difference beyond tolerance (rad) that trips SPEED_MISMATCH
-L_HOLD_MASK = 33  # bitmask (1 << code) of the faults answered by a stop and hold (hold_faults)
-L_BRAKE_REL_N = 34  # cycles from the release command until the brakes are open (no feedback), 0 = no brake
-L_BRAKE_ENG_N = 35  # cycles from the engage command until the brakes clamp (no feedback), 0 = no brake
-L_BRAKE_TIMEOUT_N = 36  # cycles a plant with brake feedback may take to confirm a command (PLANT_FAULT)
-L_CAT1_MASK = 37  # bitmask of the faults answered by a stop, then brake, then torque off (category1_faults)
-L_BRAKE_FITTED = 38  # 2: 1.0 where the joint has a holding brake (its feedback counts), else 0.0
-L_REC_MARGIN = 40  # recovery mode: how far (rad) a joint may move beyond where it was, outward
-L_FD_DAMP = 41  # free-drive: damping as a flat acceleration per joint speed (1/s)
-L_FD_SPEED = 42  # free-drive: joint speed (rad/s) above which the damping is stronger
-L_FD_WALL_K = 43  # free-drive: stiffness of the workspace box's virtual walls (N/m)
-L_FD_WALL_B = 44  # free-drive: damping inside them (N s/m)
-L_FD_JOINT_K = 45  # free-drive: stiffness of the virtual walls at the joint ranges (N m/rad)
-L_FD_JOINT_B = 46  # free-drive: damping inside them (N m s/rad)
-L_WS = 47  # 4: the workspace box x_min, x_max, y_min, y_max (m)
-L_QRANGE = 51  # 4: the joint ranges of the parameters q1_min, q1_max, q2_min, q2_max (rad)
-L_WATCHDOG_NS = 55  # largest gap (ns) between the starts of two cycles with torque on (watchdog_gap)
-L_SIZE = 56
+LIMITS = Layout("safety limits L", (
+    Field("qmin", 2, "rad", "soft lower joint limits (rad)"),
+    Field("qmax", 2, "rad", "soft upper joint limits (rad)"),
+    Field("dqmax", 2, "rad/s", "speed limits (rad/s)"),
+    Field("follow", 2, "rad", "following-error limits (rad)"),
+    Field("innov", 2, "rad", "innovation limits (rad)"),
+    Field("sat_n", 1, "cycles", "cycles of sustained saturation"),
+    Field("silent_n", 1, "cycles", "consecutive stale cycles"),
+    Field("miss_n", 1, "cycles", "consecutive missed deadlines"),
+    Field("dt", 1, "s", "RT period (s)"),
+    Field("period_ns", 1, "ns", "RT period (ns): a cycle later than this missed its deadline"),
+    Field("decel", 1, "rad/s^2", "smooth-stop deceleration limit (rad/s^2)"),
+    Field("stop_min", 1, "s", "shortest smooth stop (s)"),
+    Field("settle_n", 1, "samples", "fresh samples the estimator needs before enable"),
+    Field("alive_n", 1, "samples", "fresh samples since the plant was last silent that make it 'alive' "
+          "(enable, reset)"),
+    Field("start_tol", 1, "rad", "largest distance (rad) between a task's first sample and the estimate at "
+          "start"),
+    Field("hold_speed", 1, "rad/s", "enable above this speed (rad/s) first stops smoothly"),
+    Field("ramp_n", 1, "cycles", "cycles over which gain changes are ramped (0 = at once)"),
+    Field("hb_timeout", 1, "s", "deadman timeout (s)"),
+    Field("stuck", 1, "rad", "reference travel (rad) with an unchanged reading that means a stuck sensor"),
+    Field("emf_r", 2, "ohm", "motor terminal resistance (ohm), nominal"),
+    Field("emf_ind", 2, "H", "motor inductance (H)"),
+    Field("emf_k", 2, "V*s/rad", "back-EMF volts per joint rad/s, DIR N ke"),
+    Field("emf_tol", 1, "rad/s", "speed difference always tolerated (rad/s, joint)"),
+    Field("emf_runc", 1, "-", "relative uncertainty of the resistance: tolerance grows by RUNC R |i| / (N "
+          "ke)"),
+    Field("emf_travel", 1, "rad", "CUSUM of the speed difference beyond tolerance (rad) that trips "
+          "SPEED_MISMATCH"),
+    Field("hold_mask", 1, "bitmask", "bitmask (1 << code) of the faults answered by a stop and hold "
+          "(hold_faults)"),
+    Field("brake_rel_n", 1, "cycles", "cycles from the release command until the brakes are open (no "
+          "feedback), 0 = no brake"),
+    Field("brake_eng_n", 1, "cycles", "cycles from the engage command until the brakes clamp (no feedback), "
+          "0 = no brake"),
+    Field("brake_timeout_n", 1, "cycles", "cycles a plant with brake feedback may take to confirm a command "
+          "(PLANT_FAULT)"),
+    Field("cat1_mask", 1, "bitmask", "bitmask of the faults answered by a stop, then brake, then torque off "
+          "(category1_faults)"),
+    Field("brake_fitted", 2, "-", "1.0 where the joint has a holding brake (its feedback counts), else 0.0"),
+    Field("rec_margin", 1, "rad", "recovery mode: how far (rad) a joint may move beyond where it was, "
+          "outward"),
+    Field("fd_damp", 1, "1/s", "free-drive: damping as a flat acceleration per joint speed (1/s)"),
+    Field("fd_speed", 1, "rad/s", "free-drive: joint speed (rad/s) above which the damping is stronger"),
+    Field("fd_wall_k", 1, "N/m", "free-drive: stiffness of the workspace box's virtual walls (N/m)"),
+    Field("fd_wall_b", 1, "N s/m", "free-drive: damping inside them (N s/m)"),
+    Field("fd_joint_k", 1, "N m/rad", "free-drive: stiffness of the virtual walls at the joint ranges (N "
+          "m/rad)"),
+    Field("fd_joint_b", 1, "N m s/rad", "free-drive: damping inside them (N m s/rad)"),
+    Field("ws", 4, "m", "the workspace box x_min, x_max, y_min, y_max (m)"),
+    Field("qrange", 4, "rad", "the joint ranges of the parameters q1_min, q1_max, q2_min, q2_max (rad)"),
+    Field("watchdog_ns", 1, "ns", "largest gap (ns) between the starts of two cycles with torque on "
+          "(watchdog_gap)"),
+))
+L_QMIN = LIMITS.offset("qmin")
+L_QMAX = LIMITS.offset("qmax")
+L_DQMAX = LIMITS.offset("dqmax")
+L_FOLLOW = LIMITS.offset("follow")
+L_INNOV = LIMITS.offset("innov")
+L_SAT_N = LIMITS.offset("sat_n")
+L_SILENT_N = LIMITS.offset("silent_n")
+L_MISS_N = LIMITS.offset("miss_n")
+L_DT = LIMITS.offset("dt")
+L_PERIOD_NS = LIMITS.offset("period_ns")
+L_DECEL = LIMITS.offset("decel")
+L_STOP_MIN = LIMITS.offset("stop_min")
+L_SETTLE_N = LIMITS.offset("settle_n")
+L_ALIVE_N = LIMITS.offset("alive_n")
+L_START_TOL = LIMITS.offset("start_tol")
+L_HOLD_SPEED = LIMITS.offset("hold_speed")
+L_RAMP_N = LIMITS.offset("ramp_n")
+L_HB_TIMEOUT = LIMITS.offset("hb_timeout")
+L_STUCK = LIMITS.offset("stuck")
+L_EMF_R = LIMITS.offset("emf_r")
+L_EMF_IND = LIMITS.offset("emf_ind")
+L_EMF_K = LIMITS.offset("emf_k")
+L_EMF_TOL = LIMITS.offset("emf_tol")
+L_EMF_RUNC = LIMITS.offset("emf_runc")
+L_EMF_TRAVEL = LIMITS.offset("emf_travel")
+L_HOLD_MASK = LIMITS.offset("hold_mask")
+L_BRAKE_REL_N = LIMITS.offset("brake_rel_n")
+L_BRAKE_ENG_N = LIMITS.offset("brake_eng_n")
+L_BRAKE_TIMEOUT_N = LIMITS.offset("brake_timeout_n")
+L_CAT1_MASK = LIMITS.offset("cat1_mask")
+L_BRAKE_FITTED = LIMITS.offset("brake_fitted")
+L_REC_MARGIN = LIMITS.offset("rec_margin")
+L_FD_DAMP = LIMITS.offset("fd_damp")
+L_FD_SPEED = LIMITS.offset("fd_speed")
+L_FD_WALL_K = LIMITS.offset("fd_wall_k")
+L_FD_WALL_B = LIMITS.offset("fd_wall_b")
+L_FD_JOINT_K = LIMITS.offset("fd_joint_k")
+L_FD_JOINT_B = LIMITS.offset("fd_joint_b")
+L_WS = LIMITS.offset("ws")
+L_QRANGE = LIMITS.offset("qrange")
+L_WATCHDOG_NS = LIMITS.offset("watchdog_ns")
+L_SIZE = LIMITS.size
 
 FREE_DRIVE_OVERSPEED_DAMPING = 80.0
 """N m s/rad: free-drive damping of the joint speed above `free_drive_speed`, a torque per rad/s of
@@ -150,10 +247,7 @@ class SafetyConfigError(ValueError):
     """A safety configuration that cannot be used; the message names the field, value and rule."""
 
 
-def _f(default: Any, unit: str, lo: float, hi: float, doc: str, integer: bool = False,
-       lo_open: bool = False) -> Any:
-    return field(default=default, metadata={"unit": unit, "lo": lo, "hi": hi, "doc": doc, "integer": integer,
-                                            "lo_open": lo_open})
+_f = bounded_field  # the [safety] table below: default, unit, lo, hi, meaning
 
 
 def _check_flag(key: str) -> Any:
@@ -252,20 +346,10 @@ class SafetyConfig:
             if "check" in m:  # a field that is not a bounded number validates (and normalises) itself
                 object.__setattr__(self, f.name, m["check"](value))
                 continue
-            where = f"[safety] {f.name} = {value!r}"
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise SafetyConfigError(f"{where}: must be a number ({m['unit']})")
-            if m["integer"]:
-                if isinstance(value, float) and not value.is_integer():
-                    raise SafetyConfigError(f"{where}: must be a whole number of {m['unit']}")
-                object.__setattr__(self, f.name, int(value))
-            else:
-                object.__setattr__(self, f.name, float(value))
-            value = getattr(self, f.name)
-            low_ok = value > m["lo"] if m["lo_open"] else value >= m["lo"]
-            if not (math.isfinite(value) and low_ok and value <= m["hi"]):
-                bracket = "(" if m["lo_open"] else "["
-                raise SafetyConfigError(f"{where}: must be in {bracket}{m['lo']:g}, {m['hi']:g}] {m['unit']}")
+            try:
+                object.__setattr__(self, f.name, check_field(f"[safety] {f.name}", value, m))
+            except ValueError as exc:
+                raise SafetyConfigError(str(exc)) from None
 
     @classmethod
     def from_mapping(cls, values: dict[str, Any]) -> SafetyConfig:
@@ -400,3 +484,205 @@ def fault_message(code: int, joint: int, value: float, limit: float) -> str:
     else:
         detail = f"{j}value {value} limit {limit}"
     return f"{name}: {detail}"
+
+
+# ------------------------------------------------------------------ the checks the cycle runs (compiled)
+
+
+@njit
+def _trip(D: np.ndarray, code: int, joint: int, value: float, limit: float) -> None:
+    """A check fired this cycle: mark its bit; the first one in evaluation order is recorded."""
+    if D[D_TRIP] == 0.0:
+        D[D_TRIP] = code
+        D[D_TRIP + 1] = joint
+        D[D_TRIP + 2] = value
+        D[D_TRIP + 3] = limit
+    D[D_TRIP + 4] = float(int(D[D_TRIP + 4]) | (1 << code))
+
+
+@njit
+def _stuck_travel(sens: np.ndarray, D: np.ndarray, L: np.ndarray, valid: bool, torque_on: bool) -> None:
+    """How far each joint's reference travelled since its reading last changed. A hall reading
+    changes at every count edge, so a tracking arm changes it within a few counts of reference
+    travel; a frozen sensor never does, and the filter would explain the missing motion as a growing
+    disturbance (innovation small) while the real arm runs away. Only fresh valid samples count
+    (silence has its own check); the travel restarts whenever the torque is off."""
+    for j in range(2):
+        z = sens[SENS_Q1 + j]
+        if not torque_on:
+            D[D_STILL_TRAVEL + j] = 0.0
+        elif valid and z == D[D_STILL_Q + j]:
+            D[D_STILL_TRAVEL + j] += abs(D[D_REF + 3 * j + 1]) * L[L_DT]
+        elif valid:
+            D[D_STILL_TRAVEL + j] = 0.0
+        if valid:
+            D[D_STILL_Q + j] = z
+
+
+@njit
+def _emf_mismatch(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, valid: bool,
+                  torque_on: bool) -> None:
+    """Accumulate how far the motor's back-EMF says the joint moved beyond what the estimate says.
+
+    Over one period of held voltage the R-L electrics integrate exactly to
+    ke N DIR mean(dq) = mean(v) - R mean(i) - L (i_end - i_start) / T, so a plant that reports the
+    period's mean voltage and current gives the joint speed without the position counts: a frozen
+    or slipping count stream shows as a speed difference while the arm moves, even when the reference
+    stands still (where SENSOR_STUCK has nothing to compare with). A two-sided CUSUM of the difference
+    beyond a tolerance, which grows with the current by the resistance's uncertainty (a hot winding),
+    turns it into a distance: the filter's lag under a patient's bursts is oscillatory and cancels,
+    a drift adds up. Off (sums at zero) when the plant reports no voltage, measures torque instead of
+    current, or the torque is off."""
+    fresh_current = (valid and sens[SENS_EFFORT_KIND] == EFFORT_CURRENT and math.isfinite(sens[SENS_EFFORT1])
+                     and math.isfinite(sens[SENS_EFFORT1 + 1]))
+    for j in range(2):
+        v = sens[SENS_VOLT1 + j]
+        im = sens[SENS_IMEAN1 + j]
+        i_end = sens[SENS_EFFORT1 + j]
+        usable = (torque_on and fresh_current and D[D_EMF_PREV] != 0.0 and math.isfinite(v)
+                  and math.isfinite(im))
+        if usable:
+            r = L[L_EMF_R + j]
+            speed = (v - r * im - L[L_EMF_IND + j] * (i_end - D[D_EMF_IPREV + j]) / L[L_DT]) / L[L_EMF_K + j]
+            diff = speed - out[O_DQHAT + j]
+            tol = L[L_EMF_TOL] + L[L_EMF_RUNC] * r * abs(im) / abs(L[L_EMF_K + j])
+            D[D_EMF_POS + j] = max(0.0, D[D_EMF_POS + j] + (diff - tol) * L[L_DT])
+            D[D_EMF_NEG + j] = max(0.0, D[D_EMF_NEG + j] + (-diff - tol) * L[L_DT])
+        elif not torque_on:
+            D[D_EMF_POS + j] = D[D_EMF_NEG + j] = 0.0
+        D[D_EMF_IPREV + j] = i_end
+    D[D_EMF_PREV] = 1.0 if fresh_current else 0.0
+
+
+@njit
+def start_recovery(D: np.ndarray, L: np.ndarray, out: np.ndarray) -> None:
+    """Recovery mode: the joint bounds start at the soft limits widened to where the arm is plus the
+    margin, so that the arm may only move back towards the range."""
+    D[D_RECOVERY] = 1.0
+    for j in range(2):
+        q = out[O_QHAT + j]
+        D[D_QLO + j] = min(L[L_QMIN + j], q - L[L_REC_MARGIN])
+        D[D_QHI + j] = max(L[L_QMAX + j], q + L[L_REC_MARGIN])
+
+
+@njit
+def recovery_step(D: np.ndarray, L: np.ndarray, out: np.ndarray, torque_on: bool) -> None:
+    """Ratchet the recovery bounds in behind the arm (never out again, never inside the soft limits);
+    recovery mode ends once both joints are inside their soft limits, or when the torque goes."""
+    if D[D_RECOVERY] == 0.0:
+        return
+    if not torque_on:
+        D[D_RECOVERY] = 0.0
+        return
+    inside = True
+    for j in range(2):
+        q = out[O_QHAT + j]
+        D[D_QLO + j] = max(D[D_QLO + j], min(L[L_QMIN + j], q - L[L_REC_MARGIN]))
+        D[D_QHI + j] = min(D[D_QHI + j], max(L[L_QMAX + j], q + L[L_REC_MARGIN]))
+        inside = inside and L[L_QMIN + j] <= q <= L[L_QMAX + j]
+    if inside:
+        D[D_RECOVERY] = 0.0
+
+
+@njit
+def _brake_check(sens: np.ndarray, D: np.ndarray, L: np.ndarray) -> None:
+    """PLANT_FAULT (value FAULT_BRAKE) when a plant that reports its brakes has not confirmed the
+    command of a release or engage within the timeout: a brake that stays clamped would fight the
+    motors, one that stays open would let the arm fall once the torque goes."""
+    phase = D[D_BRAKE_PHASE]
+    if (phase != BRAKE_RELEASING and phase != BRAKE_ENGAGING) or D[D_BRAKE_N] < L[L_BRAKE_TIMEOUT_N] or (
+            sens[SENS_FRESH] < 0.5):  # a silent plant has its own check
+        return
+    releasing = phase == BRAKE_RELEASING
+    want = BRAKE_RELEASED if releasing else BRAKE_ENGAGED
+    for j in range(2):
+        b = sens[SENS_BRAKE1 + j]
+        if L[L_BRAKE_FITTED + j] != 0.0 and math.isfinite(b) and b != want:
+            _trip(D, F_PLANT_FAULT, j + 1, FAULT_BRAKE, 1.0 if releasing else 0.0)
+
+
+@njit
+def _watchdog(D: np.ndarray, L: np.ndarray, torque_on: bool, period_ns: int) -> None:
+    """A time-based watchdog: the drives hold the last torque until the next exchange, so a gap between
+    two cycles beyond the bound (a frozen, starved or stopped process: whatever its length, one stall
+    counts once as a missed deadline) latches WATCHDOG in the first cycle after it."""
+    if torque_on and period_ns > L[L_WATCHDOG_NS]:
+        _trip(D, F_WATCHDOG, 0, period_ns * 1e-9, L[L_WATCHDOG_NS] * 1e-9)
+
+
+@njit
+def run_checks(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, valid: bool, torque_on: bool,
+            t: float, late_ns: int, period_ns: int) -> None:
+    """Every safety check of this cycle, root causes first (see rt_core.safety)."""
+    for i in range(5):
+        D[D_TRIP + i] = 0.0
+    _watchdog(D, L, torque_on, period_ns)
+    sf = sens[SENS_FAULT]
+    if sf != 0.0:  # NaN included
+        _trip(D, F_PLANT_FAULT, 0, sf, 0.0)
+    for j in range(2):
+        st = sens[SENS_STATUS1 + j]
+        if math.isfinite(st) and (int(st) & STATUS_FAULT) != 0:
+            _trip(D, F_PLANT_FAULT, j + 1, st, 0.0)
+    if D[D_STALE_RUN] >= L[L_SILENT_N]:
+        _trip(D, F_PLANT_SILENT, 0, D[D_STALE_RUN], L[L_SILENT_N])
+    if sens[SENS_FRESH] > 0.5:
+        for j in range(2):
+            if not math.isfinite(sens[SENS_Q1 + j]):
+                _trip(D, F_SENSOR_INVALID, j + 1, sens[SENS_Q1 + j], 0.0)
+    if D[D_EST_INIT] != 0.0:
+        for j in range(2):
+            v = out[O_QHAT + j] + out[O_DQHAT + j] + out[O_DHAT + j] + out[O_TAU_RAW + j]
+            if not math.isfinite(v):
+                _trip(D, F_ESTIMATOR, j + 1, v, 0.0)
+        if valid:
+            for j in range(2):
+                if abs(out[O_INNOV + j]) > L[L_INNOV + j]:
+                    _trip(D, F_INNOVATION, j + 1, out[O_INNOV + j], L[L_INNOV + j])
+    _brake_check(sens, D, L)
+    if D[D_HB_ARMED] != 0.0 and t > D[D_HB_DEADLINE]:
+        D[D_HB_ARMED] = 0.0  # tripped once; a new heartbeat with deadman=arm re-arms it
+        _trip(D, F_HEARTBEAT, 0, t - D[D_HB_DEADLINE] + L[L_HB_TIMEOUT], L[L_HB_TIMEOUT])
+    if late_ns > L[L_PERIOD_NS]:
+        D[D_MISS_RUN] += 1.0
+    else:
+        D[D_MISS_RUN] = 0.0
+    _stuck_travel(sens, D, L, valid, torque_on)
+    _emf_mismatch(sens, D, L, out, valid, torque_on)
+    if not torque_on:
+        D[D_SAT_RUN] = D[D_SAT_RUN + 1] = 0.0
+        return
+    if D[D_MISS_RUN] >= L[L_MISS_N]:
+        _trip(D, F_DEADLINE, 0, D[D_MISS_RUN], L[L_MISS_N])
+    for j in range(2):
+        if D[D_STILL_TRAVEL + j] >= L[L_STUCK]:
+            _trip(D, F_SENSOR_STUCK, j + 1, D[D_STILL_TRAVEL + j], L[L_STUCK])
+    for j in range(2):
+        if D[D_EMF_POS + j] >= L[L_EMF_TRAVEL]:
+            _trip(D, F_SPEED_MISMATCH, j + 1, D[D_EMF_POS + j], L[L_EMF_TRAVEL])
+        elif D[D_EMF_NEG + j] >= L[L_EMF_TRAVEL]:
+            _trip(D, F_SPEED_MISMATCH, j + 1, -D[D_EMF_NEG + j], L[L_EMF_TRAVEL])
+    if D[D_LIFTED] == 0.0:
+        recovering = D[D_RECOVERY] != 0.0  # the bounds ratcheting in from where the arm was
+        for j in range(2):
+            q = out[O_QHAT + j]
+            lo = D[D_QLO + j] if recovering else L[L_QMIN + j]
+            hi = D[D_QHI + j] if recovering else L[L_QMAX + j]
+            if q < lo:
+                _trip(D, F_JOINT_LIMIT, j + 1, q, lo)
+            elif q > hi:
+                _trip(D, F_JOINT_LIMIT, j + 1, q, hi)
+    for j in range(2):
+        if abs(out[O_DQHAT + j]) > L[L_DQMAX + j]:
+            _trip(D, F_VELOCITY, j + 1, out[O_DQHAT + j], L[L_DQMAX + j])
+    for j in range(2):
+        e = D[D_REF + 3 * j] - out[O_QHAT + j]
+        if abs(e) > L[L_FOLLOW + j]:
+            _trip(D, F_FOLLOWING, j + 1, e, L[L_FOLLOW + j])
+    for j in range(2):
+        if out[O_SAT + j] > 0.5:
+            D[D_SAT_RUN + j] += 1.0
+        else:
+            D[D_SAT_RUN + j] = 0.0
+        if D[D_SAT_RUN + j] >= L[L_SAT_N]:
+            _trip(D, F_SATURATION, j + 1, D[D_SAT_RUN + j], L[L_SAT_N])
