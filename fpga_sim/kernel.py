@@ -89,34 +89,47 @@ def seed_noise(seed: int) -> None:
 
 
 @njit
-def _amplifier_k(D: np.ndarray, X: np.ndarray, k: int, i_ref: float, i_noise: float, kp: float, kih: float,
-                 kbc: float, back_emf: float, vbus: float, h: float) -> tuple[float, float, bool, bool]:
-    """One substep of joint k's current limit, PI, voltage saturation and R-L electrics (X in place).
-
-    Returns (mean motor current over the substep, applied voltage, setpoint clamped, voltage
-    saturated). The mean, not the end value, is what makes the torque impulse exact under ZOH.
-    """
+def _amplifier_constants_k(D: np.ndarray, k: int, h: float) -> tuple[float, float, float, float, float, float, float,
+                                                                    float, float, float]:
+    """Joint k's current-loop and electrics constants, folded once per period for `_amplifier_k`:
+    (continuous limit, its square, I^2 t budget, peak limit, Kp, Ki h, back-calculation gain Ki h / Kp,
+    1 / R, ZOH pole, mean-current factor)."""
     icont = D[D_ICONT1 + k]
+    kp = D[D_KP1 + k]
+    kih = D[D_KI1 + k] * h
+    return (icont, icont * icont, D[D_I2T1 + k], D[D_IPEAK1 + k], kp, kih, kih / kp, D[D_INVR1 + k],
+            D[D_AD1 + k], D[D_AVG1 + k])
+
+
+@njit
+def _amplifier_k(amp: tuple[float, float, float, float, float, float, float, float, float, float], i_ref: float,
+                 i_noise: float, i: float, s: float, used: float, back_emf: float, vbus: float, h: float
+                 ) -> tuple[float, float, float, float, float, bool, bool]:
+    """One substep of a joint's current limit, PI, voltage saturation and R-L electrics, from its
+    state (current i, PI integrator s, I^2 t integral `used`) and constants `amp`
+    (`_amplifier_constants_k`).
+
+    Returns (i, s, used after the substep, mean motor current over the substep, applied voltage,
+    setpoint clamped, voltage saturated). The mean, not the end value, is what makes the torque
+    impulse exact under ZOH. The state travels in registers through the period's substeps, not
+    through the state vector X (every store to X made the compiled loop reload what it had read)."""
+    icont, icont2, budget, ipeak, kp, kih, kbc, inv_r, ad, avg = amp
     # I^2 t fold-back: the peak is allowed while the heating integral is below its budget; at the
     # continuous limit the integral stands still, so a folded drive stays folded under a persisting
     # demand and is released as soon as the demand drops below continuous (no chatter either way).
-    used = X[X_I2T1 + k]
-    lim = icont if used >= D[D_I2T1 + k] else D[D_IPEAK1 + k]
+    lim = icont if used >= budget else ipeak
     i_sp = min(max(i_ref, -lim), lim)
-    X[X_I2T1 + k] = max(used + (i_sp * i_sp - icont * icont) * h, 0.0)
-    i = X[X_I1 + k]
+    used = max(used + (i_sp * i_sp - icont2) * h, 0.0)
     # PI on the sampled current. Anti-windup by back-calculation with tracking time Ti = Kp / Ki
     # (gain kbc = Ki h / Kp) plus a +-VBUS bound on the integrator: it recovers from saturation
     # 2-3x faster than conditional integration, which leaves the integrator uncharged.
     e = i_sp - (i + i_noise)
-    s = X[X_S1 + k]
     u = kp * e + s
     v = min(max(u, -vbus), vbus)
-    X[X_S1 + k] = min(max(s + kih * e + kbc * (v - u), -vbus), vbus)
+    s = min(max(s + kih * e + kbc * (v - u), -vbus), vbus)
     # L di/dt = v - R i - ke omega, exact for v and omega held over the substep.
-    i_inf = (v - back_emf) * D[D_INVR1 + k]
-    X[X_I1 + k] = i_inf + (i - i_inf) * D[D_AD1 + k]
-    return i_inf + (i - i_inf) * D[D_AVG1 + k], v, i_sp != i_ref, u != v
+    i_inf = (v - back_emf) * inv_r
+    return i_inf + (i - i_inf) * ad, s, used, i_inf + (i - i_inf) * avg, v, i_sp != i_ref, u != v
 
 
 @njit
@@ -276,13 +289,11 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     pushed = fx != 0.0 or fy != 0.0
     ir1 = i_ref[0]
     ir2 = i_ref[1]
-    # Per-joint constants folded once per period.
-    kp1 = D[D_KP1]
-    kp2 = D[D_KP1 + 1]
-    kih1 = D[D_KI1] * h
-    kih2 = D[D_KI1 + 1] * h
-    kbc1 = kih1 / kp1
-    kbc2 = kih2 / kp2
+    # Per-joint constants folded once per period; the amplifiers' state in locals until the end.
+    amp1 = _amplifier_constants_k(D, 0, h)
+    amp2 = _amplifier_constants_k(D, 1, h)
+    i1, pi1, used1 = X[X_I1], X[X_S1], X[X_I2T1]
+    i2, pi2, used2 = X[X_I1 + 1], X[X_S1 + 1], X[X_I2T1 + 1]
     emf1 = D[D_KE1] * D[D_N1] * D[D_DIR1]  # back-EMF volts per joint rad/s
     emf2 = D[D_KE1 + 1] * D[D_N1 + 1] * D[D_DIR1 + 1]
     tpa1 = D[D_DIR1] * D[D_ETA1] * D[D_N1] * D[D_KT1]  # joint N m per motor ampere
@@ -324,8 +335,8 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
         z2 = noise * np.random.standard_normal() if noise > 0.0 else 0.0
         a1 = old1 if n < late else ir1
         a2 = old2 if n < late else ir2
-        im1, v1, c1, s1 = _amplifier_k(D, X, 0, a1, z1, kp1, kih1, kbc1, emf1 * dq1, vbus, h)
-        im2, v2, c2, s2 = _amplifier_k(D, X, 1, a2, z2, kp2, kih2, kbc2, emf2 * dq2, vbus, h)
+        i1, pi1, used1, im1, v1, c1, s1 = _amplifier_k(amp1, a1, z1, i1, pi1, used1, emf1 * dq1, vbus, h)
+        i2, pi2, used2, im2, v2, c2, s2 = _amplifier_k(amp2, a2, z2, i2, pi2, used2, emf2 * dq2, vbus, h)
         vsum1 += v1
         vsum2 += v2
         isum1 += im1
@@ -360,6 +371,8 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
             bin2 = X[X_BIN1 + 1]
         u1 = w1
         u2 = w2
+    X[X_I1], X[X_S1], X[X_I2T1] = i1, pi1, used1
+    X[X_I1 + 1], X[X_S1 + 1], X[X_I2T1 + 1] = i2, pi2, used2
     X[X_IREF_OLD1] = ir1
     X[X_IREF_OLD1 + 1] = ir2
     X[X_Q1] = q1

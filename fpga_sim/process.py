@@ -58,7 +58,7 @@ from fpga_sim.drive import (
     pack_drive,
 )
 from fpga_sim.kernel import ideal_braked_period, seed_noise, step_period
-from model.arm import fk_k, jacobian_k, pack_model, rest_pose
+from model.arm import fk_sc_k, jacobian_sc_k, pack_model, rest_pose
 from model.interaction import INTERACTION_PRESETS, interaction_force_k, interaction_preset, pack_interaction
 from model.jit import njit
 from model.params import DEFAULT_PARAMS, ItbotParams
@@ -82,8 +82,9 @@ def emulation_period_k(ideal: bool, D: np.ndarray, P: np.ndarray, X: np.ndarray,
     fy = hand_force[1]
     if patient:
         q1, q2, dq1, dq2 = X[X_Q1], X[X_Q1 + 1], X[X_DQ1], X[X_DQ1 + 1]
-        x, y = fk_k(P, q1, q2)
-        j11, j12, j21, j22 = jacobian_k(P, q1, q2)
+        s1, c1, s2, c2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)  # once for both
+        x, y = fk_sc_k(P, s1, c1, s2, c2)
+        j11, j12, j21, j22 = jacobian_sc_k(P, s1, c1, s2, c2)
         vx, vy = j11 * dq1 + j12 * dq2, j21 * dq1 + j22 * dq2
         px, py = interaction_force_k(I, X[X_NSTEP] * X[X_DT] - X[X_PATIENT_T0], x, y, vx, vy)
         fx += px

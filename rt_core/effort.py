@@ -34,7 +34,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from model.arm import P_G1, P_G2, P_SIZE, bias_k, jacobian_k, mass_k, pack_model
+from model.arm import P_G1, P_G2, P_SIZE, bias_sc_k, jacobian_sc_k, mass_sc_k, pack_model
 from model.jit import njit
 from model.params import DEFAULT_PARAMS, ItbotParams, param_field
 from rt_core.control import O_DHAT, O_DQHAT, O_QHAT, O_TAU, O_VT, control_step
@@ -182,8 +182,9 @@ def effort_step_k(E: np.ndarray, S: np.ndarray, out: np.ndarray, W: np.ndarray, 
     dq1, dq2 = out[O_DQHAT], out[O_DQHAT + 1]
     a1 = out[O_VT] + out[O_DHAT]
     a2 = out[O_VT + 1] + out[O_DHAT + 1]
-    m11, m12, m22 = mass_k(P, q2)
-    b1, b2 = bias_k(P, q1, q2, dq1, dq2)
+    s1, c1, s2, c2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)  # once for M, bias and J
+    m11, m12, m22 = mass_sc_k(P, c2)
+    b1, b2 = bias_sc_k(P, s1, c1, s2, c2, dq1, dq2)
     raw1 = m11 * a1 + m12 * a2 + b1 + _friction(E, 0, dq1) - out[O_TAU]
     raw2 = m12 * a1 + m22 * a2 + b2 + _friction(E, 1, dq2) - out[O_TAU + 1]
     if not (ready and math.isfinite(raw1) and math.isfinite(raw2)):
@@ -206,7 +207,7 @@ def effort_step_k(E: np.ndarray, S: np.ndarray, out: np.ndarray, W: np.ndarray, 
     eff[EF_TAU_SD] = math.sqrt(c11)
     eff[EF_TAU_SD + 1] = math.sqrt(c22)
     # f = J^-T tau: J^T = [[j11, j21], [j12, j22]], inverse = [[j22, -j21], [-j12, j11]] / det
-    j11, j12, j21, j22 = jacobian_k(P, q1, q2)
+    j11, j12, j21, j22 = jacobian_sc_k(P, s1, c1, s2, c2)
     det = j11 * j22 - j12 * j21
     if abs(det) < E[E_DETMIN]:
         for i in range(EF_F, EF_SIZE):

@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from model.arm import fk_k, jacobian_k, mass_k, solve_mass_k
+from model.arm import fk_sc_k, jacobian_sc_k, mass_sc_k, solve_mass_k
 from model.jit import njit
 from model.params import ItbotParams
 
@@ -215,8 +215,11 @@ def therapy_law_k(TH: np.ndarray, W: np.ndarray, P: np.ndarray, S_x: np.ndarray,
     fault's stop) moves towards passive whatever the mode. `compensated`: the law rejects d_hat
     (fbc_dfk). P: the controller's model."""
     q1, dq1, q2, dq2 = S_x[0], S_x[1], S_x[2], S_x[3]
-    xr, yr = fk_k(P, ref[0], ref[3])
-    x, y = fk_k(P, q1, q2)
+    # sin/cos of the reference and of the state once, for the positions and the Jacobians
+    rs1, rc1, rs2, rc2 = math.sin(ref[0]), math.cos(ref[0]), math.sin(ref[3]), math.cos(ref[3])
+    s1, c1, s2, c2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)
+    xr, yr = fk_sc_k(P, rs1, rc1, rs2, rc2)
+    x, y = fk_sc_k(P, s1, c1, s2, c2)
     ex, ey = xr - x, yr - y
     e = math.sqrt(ex * ex + ey * ey)
     W[TW_ERROR] = e
@@ -226,8 +229,8 @@ def therapy_law_k(TH: np.ndarray, W: np.ndarray, P: np.ndarray, S_x: np.ndarray,
     if mode == TH_PASSIVE:
         a = _towards(a, 1.0, step)
     else:
-        r11, r12, r21, r22 = jacobian_k(P, ref[0], ref[3])
-        j11, j12, j21, j22 = jacobian_k(P, q1, q2)
+        r11, r12, r21, r22 = jacobian_sc_k(P, rs1, rc1, rs2, rc2)
+        j11, j12, j21, j22 = jacobian_sc_k(P, s1, c1, s2, c2)
         px = ex + TH[TH_LEAD] * (r11 * ref[1] + r12 * ref[4] - j11 * dq1 - j12 * dq2)
         py = ey + TH[TH_LEAD] * (r21 * ref[1] + r22 * ref[4] - j21 * dq1 - j22 * dq2)
         judged = max(e, math.sqrt(px * px + py * py))
@@ -248,14 +251,14 @@ def therapy_law_k(TH: np.ndarray, W: np.ndarray, P: np.ndarray, S_x: np.ndarray,
     law[2] = a * ref[2] + lead * ((S_x[4] if compensated else 0.0) - TH[TH_DAMP] * dq1)
     law[5] = a * ref[5] + lead * ((S_x[6] if compensated else 0.0) - TH[TH_DAMP] * dq2)
     if r > 0.0:
-        j11, j12, j21, j22 = jacobian_k(P, q1, q2)
+        j11, j12, j21, j22 = jacobian_sc_k(P, s1, c1, s2, c2)
         vx = j11 * dq1 + j12 * dq2
         vy = j21 * dq1 + j22 * dq2
         coulomb = W[TW_FORCE] / math.sqrt(vx * vx + vy * vy + TH[TH_VEPS] * TH[TH_VEPS])
         weight = r * lead  # the resistance gives way as the assistance takes over (module docstring)
         fx = -weight * (W[TW_DAMPING] + coulomb) * vx
         fy = -weight * (W[TW_DAMPING] + coulomb) * vy
-        m11, m12, m22 = mass_k(P, q2)
+        m11, m12, m22 = mass_sc_k(P, c2)
         w1, w2 = solve_mass_k(m11, m12, m22, j11 * fx + j21 * fy, j12 * fx + j22 * fy)
         law[2] += w1
         law[5] += w2
