@@ -82,6 +82,15 @@ from model.arm import forward_dynamics_sc_k, jacobian_sc_k, mass_sc_k
 from model.jit import njit
 
 
+# The substeps test whether a joint left its hall bin on x = DIR q x (1 / RES) rather than on the
+# counts w = DIR q / RES the edges are computed from (a division, ~4x the cost of a multiplication).
+# x and w differ by at most 3 roundings, |x - w| <= 4e-16 |w|, so wherever x is farther than
+# EDGE_NEAR (|bin| + 2) from both edges of the bin, w lies inside the bin too and the test on w would
+# also say "no edge"; nearer than that, the test is made on w itself. Counts and edge times are
+# therefore exactly those of the division in every substep.
+EDGE_NEAR = 1e-12
+
+
 @njit
 def seed_noise(seed: int) -> None:
     """Seed the compiled RNG behind the measured-current noise (Numba's, not NumPy's)."""
@@ -193,8 +202,8 @@ def _rotate_k(s: float, c: float, d: float) -> tuple[float, float]:
     at any speed the arm reaches): 5th-order series, error below 1e-17, so the 20 rotations of a
     period stay at rounding level before the exact recompute at the next period."""
     d2 = d * d
-    cd = 1.0 - d2 * (0.5 - d2 / 24.0)
-    sd = d * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))
+    cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0))
+    sd = d * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0)))
     return s * cd + c * sd, c * cd - s * sd
 
 
@@ -306,12 +315,17 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     q2 = X[X_Q2]
     dq1 = X[X_DQ1]
     dq2 = X[X_DQ2]
-    # hall counting: the motor angles in counts, and the bins they were in (edges change them)
+    # hall counting: the joint angles on the counting scale (DIR q, rad; in counts once divided by
+    # RES), the bins they were in (edges change them) and how near an edge the test must be exact
     dir1, res1, dir2, res2 = D[D_DIR1], D[D_RES1], D[D_DIR1 + 1], D[D_RES1 + 1]
-    u1 = dir1 * q1 / res1
-    u2 = dir2 * q2 / res2
+    inv_res1 = 1.0 / res1
+    inv_res2 = 1.0 / res2
+    hq1 = dir1 * q1
+    hq2 = dir2 * q2
     bin1 = X[X_BIN1]
     bin2 = X[X_BIN1 + 1]
+    near1 = EDGE_NEAR * (abs(bin1) + 2.0)
+    near2 = EDGE_NEAR * (abs(bin2) + 2.0)
     X[X_EDGE_NEW1] = X[X_EDGE_NEW1 + 1] = 0.0
     t0 = X[X_NSTEP] * h
     # RT timing jitter: the new setpoints arrive X_LATE substeps into the period (docs/FPGA.md)
@@ -361,16 +375,25 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
         q2 += h * dq2
         sn1, cs1 = _rotate_k(sn1, cs1, h * dq1)
         sn2, cs2 = _rotate_k(sn2, cs2, h * dq2)
-        w1 = dir1 * q1 / res1
-        w2 = dir2 * q2 / res2
-        if w1 < bin1 or w1 >= bin1 + 1.0:
-            _count_edges_k(D, X, 0, u1, w1, t0 + n * h, h)
-            bin1 = X[X_BIN1]
-        if w2 < bin2 or w2 >= bin2 + 1.0:
-            _count_edges_k(D, X, 1, u2, w2, t0 + n * h, h)
-            bin2 = X[X_BIN1 + 1]
-        u1 = w1
-        u2 = w2
+        # Has the angle left its bin (w = DIR q / RES outside [bin, bin + 1))? Decided on the product by
+        # 1 / RES, within `near` of an edge on the exact quotient: the same outcome and the same w
+        # (EDGE_NEAR), with no division in the substeps that stay inside a bin.
+        hq1_old, hq1 = hq1, dir1 * q1
+        hq2_old, hq2 = hq2, dir2 * q2
+        x1 = hq1 * inv_res1
+        x2 = hq2 * inv_res2
+        if x1 < bin1 + near1 or x1 >= bin1 + 1.0 - near1:
+            w1 = hq1 / res1
+            if w1 < bin1 or w1 >= bin1 + 1.0:
+                _count_edges_k(D, X, 0, hq1_old / res1, w1, t0 + n * h, h)
+                bin1 = X[X_BIN1]
+                near1 = EDGE_NEAR * (abs(bin1) + 2.0)
+        if x2 < bin2 + near2 or x2 >= bin2 + 1.0 - near2:
+            w2 = hq2 / res2
+            if w2 < bin2 or w2 >= bin2 + 1.0:
+                _count_edges_k(D, X, 1, hq2_old / res2, w2, t0 + n * h, h)
+                bin2 = X[X_BIN1 + 1]
+                near2 = EDGE_NEAR * (abs(bin2) + 2.0)
     X[X_I1], X[X_S1], X[X_I2T1] = i1, pi1, used1
     X[X_I1 + 1], X[X_S1 + 1], X[X_I2T1 + 1] = i2, pi2, used2
     X[X_IREF_OLD1] = ir1
