@@ -81,7 +81,6 @@ from fpga_sim.drive import (
 from model.arm import forward_dynamics_sc_k, jacobian_sc_k, mass_sc_k
 from model.jit import njit
 
-
 # The substeps test whether a joint left its hall bin on x = DIR q x (1 / RES) rather than on the
 # counts w = DIR q / RES the edges are computed from (a division, ~4x the cost of a multiplication).
 # x and w differ by at most 3 roundings, |x - w| <= 4e-16 |w|, so wherever x is farther than
@@ -89,6 +88,7 @@ from model.jit import njit
 # also say "no edge"; nearer than that, the test is made on w itself. Counts and edge times are
 # therefore exactly those of the division in every substep.
 EDGE_NEAR = 1e-12
+AmplifierConstants = tuple[float, float, float, float, float, float, float, float, float, float]
 
 
 @njit
@@ -98,8 +98,7 @@ def seed_noise(seed: int) -> None:
 
 
 @njit
-def _amplifier_constants_k(D: np.ndarray, k: int, h: float) -> tuple[float, float, float, float, float, float, float,
-                                                                    float, float, float]:
+def _amplifier_constants_k(D: np.ndarray, k: int, h: float) -> AmplifierConstants:
     """Joint k's current-loop and electrics constants, folded once per period for `_amplifier_k`:
     (continuous limit, its square, I^2 t budget, peak limit, Kp, Ki h, back-calculation gain Ki h / Kp,
     1 / R, ZOH pole, mean-current factor)."""
@@ -111,8 +110,8 @@ def _amplifier_constants_k(D: np.ndarray, k: int, h: float) -> tuple[float, floa
 
 
 @njit
-def _amplifier_k(amp: tuple[float, float, float, float, float, float, float, float, float, float], i_ref: float,
-                 i_noise: float, i: float, s: float, used: float, back_emf: float, vbus: float, h: float
+def _amplifier_k(amp: AmplifierConstants, i_ref: float, i_noise: float, i: float, s: float, used: float,
+                 back_emf: float, vbus: float, h: float
                  ) -> tuple[float, float, float, float, float, bool, bool]:
     """One substep of a joint's current limit, PI, voltage saturation and R-L electrics, from its
     state (current i, PI integrator s, I^2 t integral `used`) and constants `amp`
@@ -120,8 +119,8 @@ def _amplifier_k(amp: tuple[float, float, float, float, float, float, float, flo
 
     Returns (i, s, used after the substep, mean motor current over the substep, applied voltage,
     setpoint clamped, voltage saturated). The mean, not the end value, is what makes the torque
-    impulse exact under ZOH. The state travels in registers through the period's substeps, not
-    through the state vector X (every store to X made the compiled loop reload what it had read)."""
+    impulse exact under ZOH. The state travels in locals through a period's substeps and is
+    written back to the state vector X once per period."""
     icont, icont2, budget, ipeak, kp, kih, kbc, inv_r, ad, avg = amp
     # I^2 t fold-back: the peak is allowed while the heating integral is below its budget; at the
     # continuous limit the integral stands still, so a folded drive stays folded under a persisting
@@ -200,7 +199,10 @@ def sense(D: np.ndarray, X: np.ndarray, meas: np.ndarray) -> None:
 def _rotate_k(s: float, c: float, d: float) -> tuple[float, float]:
     """sin/cos of (angle + d) from sin/cos of angle, for the tiny d of one substep (|d| < 1e-3 rad
     at any speed the arm reaches): 5th-order series, error below 1e-17, so the 20 rotations of a
-    period stay at rounding level before the exact recompute at the next period."""
+    period stay at rounding level before the exact recompute at the next period. The series'
+    constants are products by 1/24 and 1/120, not divisions (4 fewer per substep): d^2/24 < 5e-8
+    differs from d^2 (1/24) by at most 1 ulp, 1e-23, which can move 0.5 - d^2/24 by one ulp only
+    when it falls within 1e-23 of a rounding boundary (docs/BENCHMARKS.md "Plant side")."""
     d2 = d * d
     cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0))
     sd = d * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0)))
