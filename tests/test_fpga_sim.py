@@ -233,6 +233,26 @@ def test_hall_counts_quantize_exactly(q1, q2, dir1, dir2):
         assert abs(reconstructed - q) <= 0.5 * res + 1e-15
 
 
+@settings(max_examples=100, deadline=None)
+@given(st.integers(-2400, 2400), st.integers(-3, 3), st.sampled_from([0.0, 1e-12, 1e-9, 1e-6, 1e-3]),
+       st.sampled_from([1.0, -1.0]), st.sampled_from([1, -1]))
+def test_hall_counts_stay_exact_within_rounding_of_an_edge(n, ulps, speed, sign, direction):
+    """The substeps decide whether the angle left its bin on a product by 1/RES, and only near an
+    edge on the quotient DIR q / RES itself (fpga_sim.kernel.EDGE_NEAR): on an angle that starts
+    within a few ulps of a count boundary and creeps across it, or dwells there, the count is
+    floor(DIR q / RES) of the true angle after every substep, as the division gives it."""
+    p = joints(horizontal(PER_SUBSTEP), direction=direction)
+    res = p.joint1.rad_per_count
+    q = n * res
+    for _ in range(abs(ulps)):
+        q = float(np.nextafter(q, math.copysign(math.inf, ulps)))
+    rig = Rig(p, q0=(q, -q), dq0=(sign * speed, -sign * speed))
+    for _ in range(40):
+        m = rig.step()
+        for k in range(2):
+            assert m[fs.M_COUNT1 + k] == math.floor(direction * m[fs.M_Q1 + k] / res)
+
+
 def test_hall_resolution_is_4800_counts_per_joint_turn():
     res = 2.0 * math.pi / 4800.0
     for q, expected in ((0.0, 0), (0.5 * res, 0), (-0.5 * res, -1), (2 * math.pi - 0.5 * res, 4799),
