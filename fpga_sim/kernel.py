@@ -81,6 +81,15 @@ from fpga_sim.drive import (
 from model.arm import forward_dynamics_sc_k, jacobian_sc_k, mass_sc_k
 from model.jit import njit
 
+# The substeps test whether a joint left its hall bin on x = DIR q x (1 / RES) rather than on the
+# counts w = DIR q / RES the edges are computed from (a division, ~4x the cost of a multiplication).
+# x and w differ by at most 3 roundings, |x - w| <= 4e-16 |w|, so wherever x is farther than
+# EDGE_NEAR (|bin| + 2) from both edges of the bin, w lies inside the bin too and the test on w would
+# also say "no edge"; nearer than that, the test is made on w itself. Counts and edge times are
+# therefore exactly those of the division in every substep.
+EDGE_NEAR = 1e-12
+AmplifierConstants = tuple[float, float, float, float, float, float, float, float, float, float]
+
 
 @njit
 def seed_noise(seed: int) -> None:
@@ -89,34 +98,46 @@ def seed_noise(seed: int) -> None:
 
 
 @njit
-def _amplifier_k(D: np.ndarray, X: np.ndarray, k: int, i_ref: float, i_noise: float, kp: float, kih: float,
-                 kbc: float, back_emf: float, vbus: float, h: float) -> tuple[float, float, bool, bool]:
-    """One substep of joint k's current limit, PI, voltage saturation and R-L electrics (X in place).
-
-    Returns (mean motor current over the substep, applied voltage, setpoint clamped, voltage
-    saturated). The mean, not the end value, is what makes the torque impulse exact under ZOH.
-    """
+def _amplifier_constants_k(D: np.ndarray, k: int, h: float) -> AmplifierConstants:
+    """Joint k's current-loop and electrics constants, folded once per period for `_amplifier_k`:
+    (continuous limit, its square, I^2 t budget, peak limit, Kp, Ki h, back-calculation gain Ki h / Kp,
+    1 / R, ZOH pole, mean-current factor)."""
     icont = D[DRV_ICONT1 + k]
+    kp = D[DRV_KP1 + k]
+    kih = D[DRV_KI1 + k] * h
+    return (icont, icont * icont, D[DRV_I2T1 + k], D[DRV_IPEAK1 + k], kp, kih, kih / kp, D[DRV_INVR1 + k],
+            D[DRV_AD1 + k], D[DRV_AVG1 + k])
+
+
+@njit
+def _amplifier_k(amp: AmplifierConstants, i_ref: float, i_noise: float, i: float, s: float, used: float,
+                 back_emf: float, vbus: float, h: float
+                 ) -> tuple[float, float, float, float, float, bool, bool]:
+    """One substep of a joint's current limit, PI, voltage saturation and R-L electrics, from its
+    state (current i, PI integrator s, I^2 t integral `used`) and constants `amp`
+    (`_amplifier_constants_k`).
+
+    Returns (i, s, used after the substep, mean motor current over the substep, applied voltage,
+    setpoint clamped, voltage saturated). The mean, not the end value, is what makes the torque
+    impulse exact under ZOH. The state travels in locals through a period's substeps and is
+    written back to the state vector X once per period."""
+    icont, icont2, budget, ipeak, kp, kih, kbc, inv_r, ad, avg = amp
     # I^2 t fold-back: the peak is allowed while the heating integral is below its budget; at the
     # continuous limit the integral stands still, so a folded drive stays folded under a persisting
     # demand and is released as soon as the demand drops below continuous (no chatter either way).
-    used = X[X_I2T1 + k]
-    lim = icont if used >= D[DRV_I2T1 + k] else D[DRV_IPEAK1 + k]
+    lim = icont if used >= budget else ipeak
     i_sp = min(max(i_ref, -lim), lim)
-    X[X_I2T1 + k] = max(used + (i_sp * i_sp - icont * icont) * h, 0.0)
-    i = X[X_I1 + k]
+    used = max(used + (i_sp * i_sp - icont2) * h, 0.0)
     # PI on the sampled current. Anti-windup by back-calculation with tracking time Ti = Kp / Ki
     # (gain kbc = Ki h / Kp) plus a +-VBUS bound on the integrator: it recovers from saturation
     # 2-3x faster than conditional integration, which leaves the integrator uncharged.
     e = i_sp - (i + i_noise)
-    s = X[X_S1 + k]
     u = kp * e + s
     v = min(max(u, -vbus), vbus)
-    X[X_S1 + k] = min(max(s + kih * e + kbc * (v - u), -vbus), vbus)
+    s = min(max(s + kih * e + kbc * (v - u), -vbus), vbus)
     # L di/dt = v - R i - ke omega, exact for v and omega held over the substep.
-    i_inf = (v - back_emf) * D[DRV_INVR1 + k]
-    X[X_I1 + k] = i_inf + (i - i_inf) * D[DRV_AD1 + k]
-    return i_inf + (i - i_inf) * D[DRV_AVG1 + k], v, i_sp != i_ref, u != v
+    i_inf = (v - back_emf) * inv_r
+    return i_inf + (i - i_inf) * ad, s, used, i_inf + (i - i_inf) * avg, v, i_sp != i_ref, u != v
 
 
 @njit
@@ -178,10 +199,13 @@ def sense(D: np.ndarray, X: np.ndarray, meas: np.ndarray) -> None:
 def _rotate_k(s: float, c: float, d: float) -> tuple[float, float]:
     """sin/cos of (angle + d) from sin/cos of angle, for the tiny d of one substep (|d| < 1e-3 rad
     at any speed the arm reaches): 5th-order series, error below 1e-17, so the 20 rotations of a
-    period stay at rounding level before the exact recompute at the next period."""
+    period stay at rounding level before the exact recompute at the next period. The series'
+    constants are products by 1/24 and 1/120, not divisions (4 fewer per substep): d^2/24 < 5e-8
+    differs from d^2 (1/24) by at most 1 ulp, 1e-23, which can move 0.5 - d^2/24 by one ulp only
+    when it falls within 1e-23 of a rounding boundary (docs/BENCHMARKS.md "Plant side")."""
     d2 = d * d
-    cd = 1.0 - d2 * (0.5 - d2 / 24.0)
-    sd = d * (1.0 - d2 * (1.0 / 6.0 - d2 / 120.0))
+    cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0))
+    sd = d * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0)))
     return s * cd + c * sd, c * cd - s * sd
 
 
@@ -276,13 +300,11 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     pushed = fx != 0.0 or fy != 0.0
     ir1 = i_ref[0]
     ir2 = i_ref[1]
-    # Per-joint constants folded once per period.
-    kp1 = D[DRV_KP1]
-    kp2 = D[DRV_KP1 + 1]
-    kih1 = D[DRV_KI1] * h
-    kih2 = D[DRV_KI1 + 1] * h
-    kbc1 = kih1 / kp1
-    kbc2 = kih2 / kp2
+    # Per-joint constants folded once per period; the amplifiers' state in locals until the end.
+    amp1 = _amplifier_constants_k(D, 0, h)
+    amp2 = _amplifier_constants_k(D, 1, h)
+    i1, pi1, used1 = X[X_I1], X[X_S1], X[X_I2T1]
+    i2, pi2, used2 = X[X_I1 + 1], X[X_S1 + 1], X[X_I2T1 + 1]
     emf1 = D[DRV_KE1] * D[DRV_N1] * D[DRV_DIR1]  # back-EMF volts per joint rad/s
     emf2 = D[DRV_KE1 + 1] * D[DRV_N1 + 1] * D[DRV_DIR1 + 1]
     tpa1 = D[DRV_DIR1] * D[DRV_ETA1] * D[DRV_N1] * D[DRV_KT1]  # joint N m per motor ampere
@@ -295,12 +317,17 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     q2 = X[X_Q2]
     dq1 = X[X_DQ1]
     dq2 = X[X_DQ2]
-    # hall counting: the motor angles in counts, and the bins they were in (edges change them)
+    # hall counting: the joint angles on the counting scale (DIR q, rad; in counts once divided by
+    # RES), the bins they were in (edges change them) and how near an edge the test must be exact
     dir1, res1, dir2, res2 = D[DRV_DIR1], D[DRV_RES1], D[DRV_DIR1 + 1], D[DRV_RES1 + 1]
-    u1 = dir1 * q1 / res1
-    u2 = dir2 * q2 / res2
+    inv_res1 = 1.0 / res1
+    inv_res2 = 1.0 / res2
+    hq1 = dir1 * q1
+    hq2 = dir2 * q2
     bin1 = X[X_BIN1]
     bin2 = X[X_BIN1 + 1]
+    near1 = EDGE_NEAR * (abs(bin1) + 2.0)
+    near2 = EDGE_NEAR * (abs(bin2) + 2.0)
     X[X_EDGE_NEW1] = X[X_EDGE_NEW1 + 1] = 0.0
     t0 = X[X_NSTEP] * h
     # RT timing jitter: the new setpoints arrive X_LATE substeps into the period (docs/FPGA.md)
@@ -324,8 +351,8 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
         z2 = noise * np.random.standard_normal() if noise > 0.0 else 0.0
         a1 = old1 if n < late else ir1
         a2 = old2 if n < late else ir2
-        im1, v1, c1, s1 = _amplifier_k(D, X, 0, a1, z1, kp1, kih1, kbc1, emf1 * dq1, vbus, h)
-        im2, v2, c2, s2 = _amplifier_k(D, X, 1, a2, z2, kp2, kih2, kbc2, emf2 * dq2, vbus, h)
+        i1, pi1, used1, im1, v1, c1, s1 = _amplifier_k(amp1, a1, z1, i1, pi1, used1, emf1 * dq1, vbus, h)
+        i2, pi2, used2, im2, v2, c2, s2 = _amplifier_k(amp2, a2, z2, i2, pi2, used2, emf2 * dq2, vbus, h)
         vsum1 += v1
         vsum2 += v2
         isum1 += im1
@@ -350,16 +377,27 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
         q2 += h * dq2
         sn1, cs1 = _rotate_k(sn1, cs1, h * dq1)
         sn2, cs2 = _rotate_k(sn2, cs2, h * dq2)
-        w1 = dir1 * q1 / res1
-        w2 = dir2 * q2 / res2
-        if w1 < bin1 or w1 >= bin1 + 1.0:
-            _count_edges_k(D, X, 0, u1, w1, t0 + n * h, h)
-            bin1 = X[X_BIN1]
-        if w2 < bin2 or w2 >= bin2 + 1.0:
-            _count_edges_k(D, X, 1, u2, w2, t0 + n * h, h)
-            bin2 = X[X_BIN1 + 1]
-        u1 = w1
-        u2 = w2
+        # Has the angle left its bin (w = DIR q / RES outside [bin, bin + 1))? Decided on the product by
+        # 1 / RES, within `near` of an edge on the exact quotient: the same outcome and the same w
+        # (EDGE_NEAR), with no division in the substeps that stay inside a bin.
+        hq1_old, hq1 = hq1, dir1 * q1
+        hq2_old, hq2 = hq2, dir2 * q2
+        x1 = hq1 * inv_res1
+        x2 = hq2 * inv_res2
+        if x1 < bin1 + near1 or x1 >= bin1 + 1.0 - near1:
+            w1 = hq1 / res1
+            if w1 < bin1 or w1 >= bin1 + 1.0:
+                _count_edges_k(D, X, 0, hq1_old / res1, w1, t0 + n * h, h)
+                bin1 = X[X_BIN1]
+                near1 = EDGE_NEAR * (abs(bin1) + 2.0)
+        if x2 < bin2 + near2 or x2 >= bin2 + 1.0 - near2:
+            w2 = hq2 / res2
+            if w2 < bin2 or w2 >= bin2 + 1.0:
+                _count_edges_k(D, X, 1, hq2_old / res2, w2, t0 + n * h, h)
+                bin2 = X[X_BIN1 + 1]
+                near2 = EDGE_NEAR * (abs(bin2) + 2.0)
+    X[X_I1], X[X_S1], X[X_I2T1] = i1, pi1, used1
+    X[X_I1 + 1], X[X_S1 + 1], X[X_I2T1 + 1] = i2, pi2, used2
     X[X_IREF_OLD1] = ir1
     X[X_IREF_OLD1 + 1] = ir2
     X[X_Q1] = q1
