@@ -203,63 +203,86 @@ def mujoco_rtf(duration: float) -> float:
 
 def bench_sweep(quick: bool, progress: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
     """Sweep throughput of one sweep (the issue-16 plant set, paper-s3 and simple-task, tuned DFK)
-    on 1 local worker, 2 local workers and a Dask cluster of 2 worker processes on loopback, side by
-    side: runs/s and simulated s/s of each (workers started and kernels loaded before the clock), the
-    ratios, and whether the three gave identical results."""
+    on 1 local worker, 2 local workers, a Dask cluster of 2 worker processes on loopback as sweeps
+    configure it (itbot.sweep.DASK_QUIET) and the same with Dask's default configuration, side by
+    side: runs/s, simulated s/s and CPU time of each (workers started and kernels loaded before the
+    clock), the ratios, the load average, and whether all gave identical results."""
     from dataclasses import replace
 
-    from itbot.sweep import DEFAULT_SPEC, TIMING_COLUMNS, Workers
+    from itbot.sweep import DEFAULT_SPEC, TIMING_COLUMNS, Workers, local_dask_cluster
 
     spec = replace(DEFAULT_SPEC, plants=6 if quick else 30, scenarios=("paper-s3", "simple-task"),
                    controllers=(("fbc_dfk", None),))
     runs = list(range(spec.runs))
 
-    def dask_workers(stack: contextlib.ExitStack) -> Workers:
-        from distributed import Client, LocalCluster
-
-        cluster = stack.enter_context(LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                                   host="127.0.0.1", dashboard_address=None))
-        return Workers(client=stack.enter_context(Client(cluster)))
+    def dask_workers(config: dict[str, Any] | None) -> Callable[[contextlib.ExitStack], Workers]:
+        return lambda stack: Workers(client=stack.enter_context(local_dask_cluster(2, config)))
 
     makers: dict[str, Callable[[contextlib.ExitStack], Workers]] = {
         "local_1": lambda _: Workers(1), "local_2": lambda _: Workers(2)}
     if importlib.util.find_spec("distributed") is not None:
-        makers["dask_2"] = dask_workers
-    result: dict[str, Any] = {"runs": len(runs), "plants": spec.plants, "scenarios": list(spec.scenarios)}
+        makers["dask_2"] = dask_workers(None)
+        makers["dask_2_defaults"] = dask_workers({})
+    result: dict[str, Any] = {"runs": len(runs), "plants": spec.plants, "scenarios": list(spec.scenarios),
+                              "load_before": os.getloadavg()}
     rows_of = {}
     for label, make in makers.items():
         progress(f"      {label} ...")
         with contextlib.ExitStack() as stack:
             pool = stack.enter_context(make(stack))
             pool.run(spec, runs[:2])  # start the workers and load the kernels: not timed
-            t0 = time.perf_counter()
+            cpu0, t0 = _tree_cpu_s(), time.perf_counter()
             rows = pool.run(spec, runs)
-            wall = time.perf_counter() - t0
+            wall, cpu = time.perf_counter() - t0, _tree_cpu_s() - cpu0
         simulated = sum(r["rtf [-]"] * r["wall [s]"] for r in rows)
-        result[label] = {"wall_s": wall, "runs_per_s": len(runs) / wall,
+        result[label] = {"wall_s": wall, "runs_per_s": len(runs) / wall, "cpu_s": cpu,
                          "simulated_s_per_s": simulated / wall,
                          "rtf_median": float(np.median([r["rtf [-]"] for r in rows]))}
         rows_of[label] = [{k: repr(v) for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+    result["load_after"] = os.getloadavg()
     result["speedup_2_vs_1"] = result["local_2"]["runs_per_s"] / result["local_1"]["runs_per_s"]
-    if "dask_2" in result:
-        result["dask_vs_local_2"] = result["dask_2"]["runs_per_s"] / result["local_2"]["runs_per_s"]
+    for label in ("dask_2", "dask_2_defaults"):
+        if label in result:
+            result[f"{label}_vs_local_2"] = result[label]["runs_per_s"] / result["local_2"]["runs_per_s"]
     result["identical_results"] = all(rows == rows_of["local_1"] for rows in rows_of.values())
     return result
+
+
+def _tree_cpu_s() -> float:
+    """CPU time (user + system, s) of this process and every live descendant (worker pools, Dask's
+    nannies, workers and scheduler): what a configuration costs in CPU, whatever else the machine runs.
+    A process that exits in between is not counted (every pool here outlives its timed batch). NaN
+    without psutil (it comes with the `sweep` extra)."""
+    try:
+        import psutil
+    except ImportError:
+        return math.nan
+
+    total = 0.0
+    me = psutil.Process()
+    for proc in [me, *me.children(recursive=True)]:
+        with contextlib.suppress(psutil.Error):
+            t = proc.cpu_times()
+            total += t.user + t.system
+    return total
 
 
 def format_sweep(s: dict[str, Any]) -> str:
     """The sweep-throughput block of the report."""
     names = {"local_1": "1 local worker", "local_2": "2 local workers",
-             "dask_2": "Dask, 2 workers on loopback"}
+             "dask_2": "Dask, 2 workers on loopback", "dask_2_defaults": "the same, Dask's defaults"}
+    load = " / ".join(f"{v:.1f}" for v in s["load_before"])
     lines = [f"sweep throughput: {s['runs']} runs ({s['plants']} plants x {', '.join(s['scenarios'])}, "
-             "tuned DFK, full fidelity)"]
+             f"tuned DFK, full fidelity); load average before {load} (1 / 5 / 15 min)"]
     for key, label in names.items():
         if key in s:
             v = s[key]
             lines.append(f"   {label:<32}{v['runs_per_s']:8.2f} runs/s {v['simulated_s_per_s']:9.0f} "
-                         f"simulated s/s (run RTF median {v['rtf_median']:.0f}x, {v['wall_s']:.1f} s)")
+                         f"simulated s/s (run RTF median {v['rtf_median']:.0f}x, {v['wall_s']:.1f} s wall, "
+                         f"{v['cpu_s']:.1f} s CPU)")
     lines.append(f"   2 vs 1 local workers: {s['speedup_2_vs_1']:.2f}x"
-                 + (f"; Dask vs 2 local workers: {s['dask_vs_local_2']:.2f}x" if "dask_vs_local_2" in s
+                 + (f"; Dask vs 2 local workers: {s['dask_2_vs_local_2']:.2f}x (Dask's defaults: "
+                    f"{s['dask_2_defaults_vs_local_2']:.2f}x)" if "dask_2_vs_local_2" in s
                     else "; Dask not installed (pip install 'itbot-rt[sweep]')"))
     lines.append(f"   identical results everywhere: {s['identical_results']}")
     return "\n".join(lines)

@@ -14,6 +14,7 @@ Every run goes through `run_case`, the one place this module (and `itbot.tune`) 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
@@ -563,21 +564,65 @@ def chunks(runs: Sequence[int], workers: int, size: int | None = None) -> list[l
 
 
 
+DASK_QUIET: dict[str, Any] = {
+    # the statistical profiler: samples every thread's stack every 10 ms for the dashboard
+    "distributed.worker.profile.enabled": False,
+    # GIL contention polled every 1 ms (when gilknocker is installed)
+    "distributed.admin.system-monitor.gil.enabled": False,
+    # psutil CPU / memory / network / disk counters for the dashboard, every 500 ms
+    "distributed.admin.system-monitor.interval": "2s",
+    # memory-limit checks every 100 ms; a run's memory does not grow
+    "distributed.worker.memory.monitor-interval": "1s",
+    # event-loop health check every 20 ms (it warns only after 3 s blocked)
+    "distributed.admin.tick.interval": "500ms",
+}
+"""Dask settings for sweeps (documented `distributed` configuration keys): each turns off or slows a
+periodic service of the worker, nanny, scheduler and client processes that the dashboard uses and
+a sweep does not; together they cost each worker ~60 % of its task's CPU time on a loaded 2-core
+machine (docs/BENCHMARKS.md "Sweep throughput"). A worker reads its configuration when it starts:
+`local_dask_cluster` starts its workers with these; workers of a remote cluster take them from
+their own environment (docs/SWEEPS.md "Where it runs")."""
+
+
+@contextlib.contextmanager
+def local_dask_cluster(workers: int, config: dict[str, Any] | None = None) -> Iterator[Any]:
+    """A Client of a Dask LocalCluster of `workers` single-threaded worker processes on loopback
+    (no dashboard), started with `config` (default DASK_QUIET): what `itbot bench sweep` compares
+    with the local worker pool."""
+    import dask
+    from distributed import Client, LocalCluster
+
+    with dask.config.set(DASK_QUIET if config is None else config), \
+            LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                         dashboard_address=None) as cluster, \
+            Client(cluster, set_as_default=False) as client:
+        yield client
+
+
 def connect(address: str, timeout: float = 5.0) -> Any:
-    """A dask.distributed Client of the scheduler at `address`; SweepError (one line) when it does
-    not answer within `timeout` s or the address is not a scheduler address."""
+    """A dask.distributed Client of the scheduler at `address` (its own event loop configured with
+    DASK_QUIET); SweepError (one line) when it does not answer within `timeout` s or the address is
+    not a scheduler address."""
     if "://" not in address:
         raise SweepError(f"--scheduler {address!r}: must be a scheduler address such as tcp://HOST:8786")
     try:
+        import dask
         from distributed import Client
     except ImportError:
         raise SweepError("--scheduler needs dask.distributed: pip install 'itbot-rt[sweep]'") from None
     try:
-        return Client(address, timeout=f"{timeout}s", set_as_default=False)
+        with dask.config.set(DASK_QUIET):
+            return Client(address, timeout=f"{timeout}s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
         first_line = str(exc).splitlines()[0] if str(exc) else ""
         raise SweepError(f"the Dask scheduler at {address} does not answer: "
                          f"{exc.__class__.__name__}: {first_line}") from None
+
+
+def dask_slots(client: Any) -> int:
+    """How many runs the cluster of `client` executes at once: its workers' threads, summed (a worker
+    started with --nthreads 2 runs two chunks at a time); at least 1."""
+    return max(sum(client.nthreads().values()), 1)
 
 
 class Workers:
@@ -587,8 +632,7 @@ class Workers:
 
     def __init__(self, workers: int | None = None, client: Any = None) -> None:
         self.client = client
-        self.workers = (max(len(client.scheduler_info().get("workers", {})), 1) if client is not None
-                        else workers or os.cpu_count() or 1)
+        self.workers = (dask_slots(client) if client is not None else workers or os.cpu_count() or 1)
         self._pool: Any = None
         self._warm = False
 

@@ -3,11 +3,13 @@ and on a real Dask cluster, replay, and refusal of bad declarations."""
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,19 +17,24 @@ import pytest
 from itbot.scenarios import run_scenario
 from itbot.sim import HallFault
 from itbot.sweep import (
+    DASK_QUIET,
     DEFAULT_SPEC,
     ISSUE16_PLANTS,
     TIMING_COLUMNS,
     Distribution,
     SweepSpec,
+    dask_slots,
     execute,
     load_run,
+    local_dask_cluster,
     parse_spec,
     run_case,
 )
 from rt_core import control
 from rt_core.interaction import INTERACTION_PRESETS
 from rt_core.params import DEFAULT_PARAMS, with_overrides
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def itbot(*args, cwd=None, timeout=300):
@@ -105,18 +112,23 @@ def _free_port():
 def test_a_dask_cluster_on_loopback_gives_the_local_results_bit_for_bit(tmp_path):
     """A real scheduler and two worker processes (the dask CLIs), as a cluster would run them."""
     distributed = pytest.importorskip("distributed")
+    import dask
+
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
-    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    # the workers configured as docs/SWEEPS.md "Where it runs" tells a remote cluster's operator
+    exports = re.findall(r"^ +export (DASK_\w+)=(\S+)$", (ROOT / "docs" / "SWEEPS.md").read_text(), re.M)
+    assert len(exports) == len(DASK_QUIET)
+    env = {**os.environ, "PYTHONPATH": os.getcwd(), **dict(exports)}
     common = ["--no-dashboard"]
     procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
                                "--port", str(port), *common], env=env, cwd=tmp_path,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
-        for _ in range(2):
+        for nthreads in (1, 2):  # one worker runs two chunks at once
             procs.append(subprocess.Popen(
                 [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nworkers", "1",
-                 "--nthreads", "1", "--memory-limit", "0", *common], env=env, cwd=tmp_path,
+                 "--nthreads", str(nthreads), "--memory-limit", "0", *common], env=env, cwd=tmp_path,
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         client = None
         deadline = time.monotonic() + 120
@@ -130,17 +142,36 @@ def test_a_dask_cluster_on_loopback_gives_the_local_results_bit_for_bit(tmp_path
             time.sleep(0.5)
         assert client is not None and len(client.scheduler_info()["workers"]) == 2
         try:
+            assert dask_slots(client) == 3  # chunks are sized for every thread of the cluster
             on_cluster = execute(SMALL, client=client)
             hosts = set(client.run(os.getpid).values())
+            configs = client.run(lambda: {key: dask.config.get(key) for key in DASK_QUIET})
         finally:
             client.close()
         assert len(hosts) == 2 and os.getpid() not in hosts
+        assert all(config == DASK_QUIET for config in configs.values())
         assert results(on_cluster) == results(execute(SMALL, workers=1))
     finally:
         for p in procs:
             p.terminate()
         for p in procs:
             p.wait(timeout=30)
+
+
+def test_a_local_dask_cluster_starts_its_workers_without_the_dashboards_services():
+    """DASK_QUIET reaches the worker processes (a worker reads its configuration when it starts, in
+    its own process): no statistical profiler sampling the runs' stacks, the slower monitors."""
+    pytest.importorskip("distributed")
+
+    def worker_view(dask_worker):
+        import dask
+
+        return ("profile" in dask_worker.periodic_callbacks,
+                {key: dask.config.get(key) for key in DASK_QUIET})
+
+    with local_dask_cluster(1) as client:
+        (profiling, config), = client.run(worker_view).values()
+    assert not profiling and config == DASK_QUIET
 
 
 @pytest.mark.parametrize("text, needle", [
