@@ -579,7 +579,7 @@ DASK_QUIET: dict[str, Any] = {
 """Dask settings for sweeps (documented `distributed` configuration keys): each turns off or slows a
 periodic service of the worker, nanny, scheduler and client processes that the dashboard uses and
 a sweep does not; together they cost each worker ~60 % of its task's CPU time on a loaded 2-core
-machine (docs/BENCHMARKS.md "Sweep throughput"). A worker reads its configuration when it starts:
+machine (docs/BENCHMARKS.md "Why Dask was slower"). A worker reads its configuration when it starts:
 `local_dask_cluster` starts its workers with these; workers of a remote cluster take them from
 their own environment (docs/SWEEPS.md "Where it runs")."""
 
