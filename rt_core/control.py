@@ -77,7 +77,9 @@ S_VT = S_DFK_SIZE  # 2 entries: flat input applied in the last cycle (rad/s^2)
 S_TAU = S_VT + 2  # 2 entries: joint torque applied in the last cycle (N m)
 S_STEPS = S_TAU + 2  # cycles run since the state was created
 S_SMOOTH = S_STEPS + 1  # 4 entries: the two first-order stages of the feedback low-pass per joint (rad/s^2)
-S_SIZE = S_SMOOTH + 4
+S_QUIET = S_SMOOTH + 4  # 2 entries: time since the joint's last hall edge ("edges" measurement; s)
+S_TORQUE_ON = S_QUIET + 2  # 1.0 when the last cycle commanded torque
+S_SIZE = S_TORQUE_ON + 1
 
 # out: one record per cycle, two entries (joint 1, joint 2) each.
 O_TAU = 0  # saturated joint torque (N m)
@@ -300,23 +302,59 @@ def _limit(tau: float, lim: float) -> tuple[float, float]:
 
 
 @njit
-def _edge_update_k(K: np.ndarray, S: np.ndarray, j: int, z: np.ndarray) -> float:
+def _edge_update_k(K: np.ndarray, S: np.ndarray, j: int, z: np.ndarray, rest: bool) -> float:
     """The filter's correction of joint j from a measurement record z (layout Z_*) in "edges"
     measurement: at a new hall edge the exact angle it was at `age` s ago,
-    th(t - a) = th - a dth + a^2/2 (vt + d) - a^3/6 dd with the flat input vt of the last period held;
-    with no new edge, nothing, unless the prediction has left the count's bin, which is then
-    corrected to the bin's nearer bound. Returns the innovation."""
+    th(t - a) = th - a dth + a^2/2 (vt + d) - a^3/6 dd with the flat input vt of the last period held.
+    With no new edge the count still bounds the state: the angle is inside the count's bin (a
+    prediction that left it is corrected to the nearer bound), and the joint has moved less than
+    one bin since its last edge, so while its reference rests (`rest`: the joint is held, its speed
+    should be zero) a speed estimate beyond a bin per quiet time is corrected to it
+    (`_quiet_bound_k`). Returns the innovation."""
     age = z[Z_AGE + j]
     if math.isfinite(age):
+        S[S_QUIET + j] = age
         a2 = 0.5 * age * age
         return row_update_k(K, S, j, z[Z_EDGE + j] - a2 * S[S_VT + j], 1.0, -age, a2, -a2 * age / 3.0)
+    S[S_QUIET + j] += K[K_DT]
     th = S[S_X + 2 * j]
     half = 0.5 * K[K_RES + j]
+    innov = 0.0
     if th < z[Z_Q + j] - half:
-        return row_update_k(K, S, j, z[Z_Q + j] - half, 1.0, 0.0, 0.0, 0.0)
-    if th > z[Z_Q + j] + half:
-        return row_update_k(K, S, j, z[Z_Q + j] + half, 1.0, 0.0, 0.0, 0.0)
-    return 0.0
+        innov = row_update_k(K, S, j, z[Z_Q + j] - half, 1.0, 0.0, 0.0, 0.0)
+    elif th > z[Z_Q + j] + half:
+        innov = row_update_k(K, S, j, z[Z_Q + j] + half, 1.0, 0.0, 0.0, 0.0)
+    if rest:
+        _quiet_bound_k(K, S, j)
+    return innov
+
+
+@njit
+def _torque_on_restart_k(S: np.ndarray, j: int) -> None:
+    """Joint j's filter as the torque comes on in "edges" measurement: the disturbance estimate and
+    its rate to zero, the quiet time restarted. With the torque off the filter reads the counts
+    every cycle and is told the joint falls freely, so its disturbance estimate holds the brake's
+    torque; the counts move it back within tens of ms after the release, the edges' rare corrections
+    do not (a vertical arm dropped at 0.6 rad/s at enable): so it is dropped where the brake lets go."""
+    S[S_X + 4 + 2 * j] = 0.0
+    S[S_X + 5 + 2 * j] = 0.0
+    S[S_QUIET + j] = 0.0
+    S[S_SMOOTH + 2 * j] = S[S_SMOOTH + 2 * j + 1] = 0.0  # the feedback smoothing held that torque too
+
+
+@njit
+def _quiet_bound_k(K: np.ndarray, S: np.ndarray, j: int) -> None:
+    """Correct joint j's speed estimate to +-(bin width / quiet time) when it is beyond it. Without
+    this nothing measures the speed of a joint at rest between edges: its estimate (and the
+    covariance behind it) wanders, the law follows it and the hold hunts (docs/CONTROL.md "Smooth
+    hold"). A bound on the mean speed since the edge, used for the present speed: right for a held
+    joint, wrong for one starting to move after a long rest (so it applies only while held)."""
+    bound = K[K_RES + j] / S[S_QUIET + j]
+    v = S[S_X + 2 * j + 1]
+    if v > bound:
+        row_update_k(K, S, j, bound, 0.0, 1.0, 0.0, 0.0)
+    elif v < -bound:
+        row_update_k(K, S, j, -bound, 0.0, 1.0, 0.0, 0.0)
 
 
 @njit
@@ -346,9 +384,12 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     """
     rest1 = ref[1] == 0.0 and ref[2] == 0.0  # the joint's reference rests: the hold's settings apply
     rest2 = ref[4] == 0.0 and ref[5] == 0.0
-    if K[K_MEASUREMENT] > 0.5:
-        out[O_INNOV] = _edge_update_k(K, S, 0, q_meas)
-        out[O_INNOV + 1] = _edge_update_k(K, S, 1, q_meas)
+    if K[K_MEASUREMENT] > 0.5 and torque_on:
+        if S[S_TORQUE_ON] == 0.0:
+            _torque_on_restart_k(S, 0)
+            _torque_on_restart_k(S, 1)
+        out[O_INNOV] = _edge_update_k(K, S, 0, q_meas, rest1)
+        out[O_INNOV + 1] = _edge_update_k(K, S, 1, q_meas, rest2)
     else:
         out[O_INNOV] = measurement_update_k(K, S, 0, q_meas[0])
         out[O_INNOV + 1] = measurement_update_k(K, S, 1, q_meas[1])
@@ -418,4 +459,5 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     S[S_VT + 1] = va2
     S[S_TAU] = tau1
     S[S_TAU + 1] = tau2
+    S[S_TORQUE_ON] = 1.0 if torque_on else 0.0
     S[S_STEPS] += 1.0
