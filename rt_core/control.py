@@ -302,14 +302,14 @@ def _limit(tau: float, lim: float) -> tuple[float, float]:
 
 
 @njit
-def _edge_update_k(K: np.ndarray, S: np.ndarray, j: int, z: np.ndarray, rest: bool) -> float:
+def _edge_update_k(K: np.ndarray, S: np.ndarray, j: int, z: np.ndarray, unplanned: bool) -> float:
     """The filter's correction of joint j from a measurement record z (layout Z_*) in "edges"
     measurement: at a new hall edge the exact angle it was at `age` s ago,
     th(t - a) = th - a dth + a^2/2 (vt + d) - a^3/6 dd with the flat input vt of the last period held.
     With no new edge the count still bounds the state: the angle is inside the count's bin (a
     prediction that left it is corrected to the nearer bound), and the joint has moved less than
-    one bin since its last edge, so while its reference rests (`rest`: the joint is held, its speed
-    should be zero) a speed estimate beyond a bin per quiet time is corrected to it
+    one bin since its last edge, so unless a planned motion moves the joint (`unplanned`: held, or
+    in free-drive) a speed estimate beyond a bin per quiet time is corrected to it
     (`_quiet_bound_k`). Returns the innovation."""
     age = z[Z_AGE + j]
     if math.isfinite(age):
@@ -324,7 +324,7 @@ def _edge_update_k(K: np.ndarray, S: np.ndarray, j: int, z: np.ndarray, rest: bo
         innov = row_update_k(K, S, j, z[Z_Q + j] - half, 1.0, 0.0, 0.0, 0.0)
     elif th > z[Z_Q + j] + half:
         innov = row_update_k(K, S, j, z[Z_Q + j] + half, 1.0, 0.0, 0.0, 0.0)
-    if rest:
+    if unplanned:
         _quiet_bound_k(K, S, j)
     return innov
 
@@ -347,8 +347,9 @@ def _quiet_bound_k(K: np.ndarray, S: np.ndarray, j: int) -> None:
     """Correct joint j's speed estimate to +-(bin width / quiet time) when it is beyond it. Without
     this nothing measures the speed of a joint at rest between edges: its estimate (and the
     covariance behind it) wanders, the law follows it and the hold hunts (docs/CONTROL.md "Smooth
-    hold"). A bound on the mean speed since the edge, used for the present speed: right for a held
-    joint, wrong for one starting to move after a long rest (so it applies only while held)."""
+    hold; free-drive, whose reference is the estimate, trips SENSOR_STUCK). A bound on the mean speed
+    since the edge, used for the present speed: right for a joint at rest, wrong for one a task starts
+    moving after a long rest (so a planned motion is exempt)."""
     bound = K[K_RES + j] / S[S_QUIET + j]
     v = S[S_X + 2 * j + 1]
     if v > bound:
@@ -384,12 +385,15 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     """
     rest1 = ref[1] == 0.0 and ref[2] == 0.0  # the joint's reference rests: the hold's settings apply
     rest2 = ref[4] == 0.0 and ref[5] == 0.0
+    # no planned motion: held, or free-drive's reference that is the estimate's own predicted speed
+    unplanned1 = rest1 or ref[1] == S[S_X + 1]
+    unplanned2 = rest2 or ref[4] == S[S_X + 3]
     if K[K_MEASUREMENT] > 0.5 and torque_on:
         if S[S_TORQUE_ON] == 0.0:
             _torque_on_restart_k(S, 0)
             _torque_on_restart_k(S, 1)
-        out[O_INNOV] = _edge_update_k(K, S, 0, q_meas, rest1)
-        out[O_INNOV + 1] = _edge_update_k(K, S, 1, q_meas, rest2)
+        out[O_INNOV] = _edge_update_k(K, S, 0, q_meas, unplanned1)
+        out[O_INNOV + 1] = _edge_update_k(K, S, 1, q_meas, unplanned2)
     else:
         out[O_INNOV] = measurement_update_k(K, S, 0, q_meas[0])
         out[O_INNOV + 1] = measurement_update_k(K, S, 1, q_meas[1])

@@ -454,8 +454,9 @@ def _sense(sens: np.ndarray, S: np.ndarray, S0: np.ndarray, D: np.ndarray, L: np
         D[D_DQM + j] = sens[SENS_DQ1 + j] if valid else math.nan  # exact speeds: the ideal plant only
         D[D_Z + Z_EDGE + j] = sens[SENS_EDGE_Q1 + j] if valid else math.nan
         D[D_Z + Z_AGE + j] = sens[SENS_EDGE_AGE1 + j] if valid else math.nan
-        f = sens[SENS_FX + j]
-        D[D_Z + Z_FX + j] = f if valid and math.isfinite(f) else 0.0
+        f = sens[SENS_FX + j]  # in free-drive the hand's push is what moves the arm: never cancelled
+        free = D[D_MODE] == MODE_FREE_DRIVE
+        D[D_Z + Z_FX + j] = f if valid and math.isfinite(f) and not free else 0.0
     return valid
 
 
