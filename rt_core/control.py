@@ -5,7 +5,7 @@ One compiled call per 1 kHz tick (`control_step`), in place and allocation-free:
 1. DFK measurement update with the measured joint angles z = [th1, th2];
 2. FBC law in flat coordinates (docs/CONTROL.md section 2, paper eq. 45)
    vartheta_i = ddq_ref_i + kd_i (dq_ref_i - dq_i) + kp_i (q_ref_i - q_i) - d_hat_i  (d_hat: fbc_dfk only);
-3. joint torque tau = M(q) vartheta + C(q, dq) dq + G(q) from `rt_core.model` (the inverse of the
+3. joint torque tau = M(q) vartheta + C(q, dq) dq + G(q) from `model.arm` (the inverse of the
    0-flat normal form), saturated at the torque of the peak current limit, and motor currents;
 4. the flat input actually applied, vartheta_applied = M^-1 (tau_sat - C dq - G), drives the DFK time
    update, so saturation never corrupts the disturbance estimate.
@@ -24,12 +24,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from model.actuation import A_SIZE, A_TAUMAX1, pack_actuation, torque_to_current_k
+from model.arm import P_SIZE, bias_k, jacobian_k, mass_k, pack_model, solve_mass_k
+from model.jit import njit
+from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core import dfk
-from rt_core.actuation import A_SIZE, A_TAUMAX1, pack_actuation, torque_to_current_k
 from rt_core.dfk import K_DFK_SIZE, S_DFK_SIZE, S_X, measurement_update_k, row_update_k, time_update_k
-from rt_core.jit import njit
-from rt_core.model import P_SIZE, bias_k, jacobian_k, mass_k, pack_model, solve_mass_k
-from rt_core.params import DEFAULT_PARAMS, ItbotParams
 
 KINDS = ("fbc", "fbc_dfk")
 MEASUREMENTS = ("counts", "edges")
@@ -56,8 +56,8 @@ K_KP = K_KIND + 1  # 2 entries (1/s^2)
 K_KD = K_KP + 2  # 2 entries (1/s)
 K_TAUMAX = K_KD + 2  # 2 entries: joint torque at the peak current limit (N m)
 K_DT = K_TAUMAX + 2  # RT period (s) the filter was discretised for
-K_MODEL = K_DT + 1  # P_SIZE entries: the controller's model, rt_core.model.pack_model
-K_ACT = K_MODEL + P_SIZE  # A_SIZE entries: rt_core.actuation.pack_actuation
+K_MODEL = K_DT + 1  # P_SIZE entries: the controller's model, model.arm.pack_model
+K_ACT = K_MODEL + P_SIZE  # A_SIZE entries: model.actuation.pack_actuation
 K_FV = K_ACT + A_SIZE  # 2 entries: viscous friction the law compensates (N m s/rad), 0 if off
 K_FC = K_FV + 2  # 2 entries: Coulomb friction the law compensates (N m), 0 if off
 K_MEASUREMENT = K_FC + 2  # index into MEASUREMENTS: 0.0 = the count's bin centre, 1.0 = hall edges
@@ -77,9 +77,7 @@ S_VT = S_DFK_SIZE  # 2 entries: flat input applied in the last cycle (rad/s^2)
 S_TAU = S_VT + 2  # 2 entries: joint torque applied in the last cycle (N m)
 S_STEPS = S_TAU + 2  # cycles run since the state was created
 S_SMOOTH = S_STEPS + 1  # 4 entries: the two first-order stages of the feedback low-pass per joint (rad/s^2)
-S_QUIET = S_SMOOTH + 4  # 2 entries: time since the joint's last hall edge ("edges" measurement; s)
-S_TORQUE_ON = S_QUIET + 2  # 1.0 when the last cycle commanded torque
-S_SIZE = S_TORQUE_ON + 1
+S_SIZE = S_SMOOTH + 4
 
 # out: one record per cycle, two entries (joint 1, joint 2) each.
 O_TAU = 0  # saturated joint torque (N m)
@@ -302,60 +300,23 @@ def _limit(tau: float, lim: float) -> tuple[float, float]:
 
 
 @njit
-def _edge_update_k(K: np.ndarray, S: np.ndarray, j: int, z: np.ndarray, unplanned: bool) -> float:
+def _edge_update_k(K: np.ndarray, S: np.ndarray, j: int, z: np.ndarray) -> float:
     """The filter's correction of joint j from a measurement record z (layout Z_*) in "edges"
     measurement: at a new hall edge the exact angle it was at `age` s ago,
-    th(t - a) = th - a dth + a^2/2 (vt + d) - a^3/6 dd with the flat input vt of the last period held.
-    With no new edge the count still bounds the state: the angle is inside the count's bin (a
-    prediction that left it is corrected to the nearer bound), and the joint has moved less than
-    one bin since its last edge, so unless a planned motion moves the joint (`unplanned`: held, or
-    in free-drive) a speed estimate beyond a bin per quiet time is corrected to it
-    (`_quiet_bound_k`). Returns the innovation."""
+    th(t - a) = th - a dth + a^2/2 (vt + d) - a^3/6 dd with the flat input vt of the last period held;
+    with no new edge, nothing, unless the prediction has left the count's bin, which is then
+    corrected to the bin's nearer bound. Returns the innovation."""
     age = z[Z_AGE + j]
     if math.isfinite(age):
-        S[S_QUIET + j] = age
         a2 = 0.5 * age * age
         return row_update_k(K, S, j, z[Z_EDGE + j] - a2 * S[S_VT + j], 1.0, -age, a2, -a2 * age / 3.0)
-    S[S_QUIET + j] += K[K_DT]
     th = S[S_X + 2 * j]
     half = 0.5 * K[K_RES + j]
-    innov = 0.0
     if th < z[Z_Q + j] - half:
-        innov = row_update_k(K, S, j, z[Z_Q + j] - half, 1.0, 0.0, 0.0, 0.0)
-    elif th > z[Z_Q + j] + half:
-        innov = row_update_k(K, S, j, z[Z_Q + j] + half, 1.0, 0.0, 0.0, 0.0)
-    if unplanned:
-        _quiet_bound_k(K, S, j)
-    return innov
-
-
-@njit
-def _torque_on_restart_k(S: np.ndarray, j: int) -> None:
-    """Joint j's filter as the torque comes on in "edges" measurement: the disturbance estimate and
-    its rate to zero, the quiet time restarted. With the torque off the filter reads the counts
-    every cycle and is told the joint falls freely, so its disturbance estimate holds the brake's
-    torque; the counts move it back within tens of ms after the release, the edges' rare corrections
-    do not (a vertical arm dropped at 0.6 rad/s at enable): so it is dropped where the brake lets go."""
-    S[S_X + 4 + 2 * j] = 0.0
-    S[S_X + 5 + 2 * j] = 0.0
-    S[S_QUIET + j] = 0.0
-    S[S_SMOOTH + 2 * j] = S[S_SMOOTH + 2 * j + 1] = 0.0  # the feedback smoothing held that torque too
-
-
-@njit
-def _quiet_bound_k(K: np.ndarray, S: np.ndarray, j: int) -> None:
-    """Correct joint j's speed estimate to +-(bin width / quiet time) when it is beyond it. Without
-    this nothing measures the speed of a joint at rest between edges: its estimate (and the
-    covariance behind it) wanders, the law follows it and the hold hunts (docs/CONTROL.md "Smooth
-    hold; free-drive, whose reference is the estimate, trips SENSOR_STUCK). A bound on the mean speed
-    since the edge, used for the present speed: right for a joint at rest, wrong for one a task starts
-    moving after a long rest (so a planned motion is exempt)."""
-    bound = K[K_RES + j] / S[S_QUIET + j]
-    v = S[S_X + 2 * j + 1]
-    if v > bound:
-        row_update_k(K, S, j, bound, 0.0, 1.0, 0.0, 0.0)
-    elif v < -bound:
-        row_update_k(K, S, j, -bound, 0.0, 1.0, 0.0, 0.0)
+        return row_update_k(K, S, j, z[Z_Q + j] - half, 1.0, 0.0, 0.0, 0.0)
+    if th > z[Z_Q + j] + half:
+        return row_update_k(K, S, j, z[Z_Q + j] + half, 1.0, 0.0, 0.0, 0.0)
+    return 0.0
 
 
 @njit
@@ -385,15 +346,9 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     """
     rest1 = ref[1] == 0.0 and ref[2] == 0.0  # the joint's reference rests: the hold's settings apply
     rest2 = ref[4] == 0.0 and ref[5] == 0.0
-    # no planned motion: held, or free-drive's reference that is the estimate's own predicted speed
-    unplanned1 = rest1 or ref[1] == S[S_X + 1]
-    unplanned2 = rest2 or ref[4] == S[S_X + 3]
-    if K[K_MEASUREMENT] > 0.5 and torque_on:
-        if S[S_TORQUE_ON] == 0.0:
-            _torque_on_restart_k(S, 0)
-            _torque_on_restart_k(S, 1)
-        out[O_INNOV] = _edge_update_k(K, S, 0, q_meas, unplanned1)
-        out[O_INNOV + 1] = _edge_update_k(K, S, 1, q_meas, unplanned2)
+    if K[K_MEASUREMENT] > 0.5:
+        out[O_INNOV] = _edge_update_k(K, S, 0, q_meas)
+        out[O_INNOV + 1] = _edge_update_k(K, S, 1, q_meas)
     else:
         out[O_INNOV] = measurement_update_k(K, S, 0, q_meas[0])
         out[O_INNOV + 1] = measurement_update_k(K, S, 1, q_meas[1])
@@ -463,5 +418,4 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     S[S_VT + 1] = va2
     S[S_TAU] = tau1
     S[S_TAU + 1] = tau2
-    S[S_TORQUE_ON] = 1.0 if torque_on else 0.0
     S[S_STEPS] += 1.0

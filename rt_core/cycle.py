@@ -26,6 +26,9 @@ import numpy as np
 from numba import types
 from numba.extending import intrinsic
 
+from model.arm import P_SIZE, fk_k, jacobian_k, mass_k, solve_mass_k
+from model.jit import njit
+from model.params import ItbotParams
 from rt_core.control import (
     K_KD,
     K_KIND,
@@ -51,9 +54,6 @@ from rt_core.control import (
 )
 from rt_core.dfk import S_X
 from rt_core.effort import EF_SIZE, W_SIZE, EffortConfig, effort_step_k, pack_effort
-from rt_core.jit import njit
-from rt_core.model import P_SIZE, fk_k, jacobian_k, mass_k, solve_mass_k
-from rt_core.params import ItbotParams
 from rt_core.plant import (
     ACT_BRAKE,
     ACT_SIZE,
@@ -77,15 +77,6 @@ from rt_core.plant import (
     SENS_VOLT1,
     STATUS_FAULT,
     new_sensors,
-)
-from rt_core.protocol import (
-    MODE_ENABLED,
-    MODE_ESTOP,
-    MODE_FAULT,
-    MODE_FREE_DRIVE,
-    MODE_IDLE,
-    MODE_RUNNING,
-    MODE_STOPPING,
 )
 from rt_core.safety import (
     F_DEADLINE,
@@ -188,6 +179,15 @@ from rt_core.therapy import (
     therapy_law_k,
 )
 from rt_core.trajectory import REF_SIZE
+from wire.state import (
+    MODE_ENABLED,
+    MODE_ESTOP,
+    MODE_FAULT,
+    MODE_FREE_DRIVE,
+    MODE_IDLE,
+    MODE_RUNNING,
+    MODE_STOPPING,
+)
 
 # ------------------------------------------------------------------ daemon state vector D (float64)
 D_MODE = 0  # protocol MODE_* code
@@ -454,9 +454,8 @@ def _sense(sens: np.ndarray, S: np.ndarray, S0: np.ndarray, D: np.ndarray, L: np
         D[D_DQM + j] = sens[SENS_DQ1 + j] if valid else math.nan  # exact speeds: the ideal plant only
         D[D_Z + Z_EDGE + j] = sens[SENS_EDGE_Q1 + j] if valid else math.nan
         D[D_Z + Z_AGE + j] = sens[SENS_EDGE_AGE1 + j] if valid else math.nan
-        f = sens[SENS_FX + j]  # in free-drive the hand's push is what moves the arm: never cancelled
-        free = D[D_MODE] == MODE_FREE_DRIVE
-        D[D_Z + Z_FX + j] = f if valid and math.isfinite(f) and not free else 0.0
+        f = sens[SENS_FX + j]
+        D[D_Z + Z_FX + j] = f if valid and math.isfinite(f) else 0.0
     return valid
 
 
