@@ -5,7 +5,7 @@ One compiled call per 1 kHz tick (`control_step`), in place and allocation-free:
 1. DFK measurement update with the measured joint angles z = [th1, th2];
 2. FBC law in flat coordinates (docs/CONTROL.md section 2, paper eq. 45)
    vartheta_i = ddq_ref_i + kd_i (dq_ref_i - dq_i) + kp_i (q_ref_i - q_i) - d_hat_i  (d_hat: fbc_dfk only);
-3. joint torque tau = M(q) vartheta + C(q, dq) dq + G(q) from `model.arm` (the inverse of the
+3. joint torque tau = M(q) vartheta + C(q, dq) dq + G(q) from `rt_core.model` (the inverse of the
    0-flat normal form), saturated at the torque of the peak current limit, and motor currents;
 4. the flat input actually applied, vartheta_applied = M^-1 (tau_sat - C dq - G), drives the DFK time
    update, so saturation never corrupts the disturbance estimate.
@@ -24,12 +24,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from model.actuation import A_SIZE, A_TAUMAX1, pack_actuation, torque_to_current_k
-from model.arm import P_SIZE, bias_k, jacobian_k, mass_k, pack_model, solve_mass_k
-from model.jit import njit
-from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core import dfk
+from rt_core.actuation import A_SIZE, A_TAUMAX1, pack_actuation, torque_to_current_k
 from rt_core.dfk import K_DFK_SIZE, S_DFK_SIZE, S_X, measurement_update_k, row_update_k, time_update_k
+from rt_core.jit import njit
+from rt_core.model import P_SIZE, bias_k, jacobian_k, mass_k, pack_model, solve_mass_k
+from rt_core.params import DEFAULT_PARAMS, ItbotParams
 
 KINDS = ("fbc", "fbc_dfk")
 MEASUREMENTS = ("counts", "edges")
@@ -56,8 +56,8 @@ K_KP = K_KIND + 1  # 2 entries (1/s^2)
 K_KD = K_KP + 2  # 2 entries (1/s)
 K_TAUMAX = K_KD + 2  # 2 entries: joint torque at the peak current limit (N m)
 K_DT = K_TAUMAX + 2  # RT period (s) the filter was discretised for
-K_MODEL = K_DT + 1  # P_SIZE entries: the controller's model, model.arm.pack_model
-K_ACT = K_MODEL + P_SIZE  # A_SIZE entries: model.actuation.pack_actuation
+K_MODEL = K_DT + 1  # P_SIZE entries: the controller's model, rt_core.model.pack_model
+K_ACT = K_MODEL + P_SIZE  # A_SIZE entries: rt_core.actuation.pack_actuation
 K_FV = K_ACT + A_SIZE  # 2 entries: viscous friction the law compensates (N m s/rad), 0 if off
 K_FC = K_FV + 2  # 2 entries: Coulomb friction the law compensates (N m), 0 if off
 K_MEASUREMENT = K_FC + 2  # index into MEASUREMENTS: 0.0 = the count's bin centre, 1.0 = hall edges

@@ -26,9 +26,6 @@ import numpy as np
 from numba import types
 from numba.extending import intrinsic
 
-from model.arm import P_SIZE, fk_k, jacobian_k, mass_k, solve_mass_k
-from model.jit import njit
-from model.params import ItbotParams
 from rt_core.control import (
     K_KD,
     K_KIND,
@@ -54,6 +51,9 @@ from rt_core.control import (
 )
 from rt_core.dfk import S_X
 from rt_core.effort import EF_SIZE, W_SIZE, EffortConfig, effort_step_k, pack_effort
+from rt_core.jit import njit
+from rt_core.model import P_SIZE, fk_k, jacobian_k, mass_k, solve_mass_k
+from rt_core.params import ItbotParams
 from rt_core.plant import (
     ACT_BRAKE,
     ACT_SIZE,
@@ -77,6 +77,15 @@ from rt_core.plant import (
     SENS_VOLT1,
     STATUS_FAULT,
     new_sensors,
+)
+from rt_core.protocol import (
+    MODE_ENABLED,
+    MODE_ESTOP,
+    MODE_FAULT,
+    MODE_FREE_DRIVE,
+    MODE_IDLE,
+    MODE_RUNNING,
+    MODE_STOPPING,
 )
 from rt_core.safety import (
     F_DEADLINE,
@@ -179,15 +188,6 @@ from rt_core.therapy import (
     therapy_law_k,
 )
 from rt_core.trajectory import REF_SIZE
-from wire.state import (
-    MODE_ENABLED,
-    MODE_ESTOP,
-    MODE_FAULT,
-    MODE_FREE_DRIVE,
-    MODE_IDLE,
-    MODE_RUNNING,
-    MODE_STOPPING,
-)
 
 # ------------------------------------------------------------------ daemon state vector D (float64)
 D_MODE = 0  # protocol MODE_* code
