@@ -472,8 +472,11 @@ def test_buttons_drive_the_daemon_and_screenshot(browser, web, client):
         page.click("#btn-disable")  # waits until the page has seen ENABLED and enabled the button
         assert client.wait_mode(("IDLE",), 5.0)["mode"] == "IDLE"
         # the page says what is happening and what to type, as `itbot hmi status` does
+        # IDLE comes first with the brakes still engaging (the disable's tail), then they hold the arm
         page.wait_for_function("() => document.querySelector('#notice-what').textContent.startsWith('IDLE')")
-        assert "the holding brakes hold the arm" in page.text_content("#notice-what")
+        page.wait_for_function("() => document.querySelector('#notice-what').textContent"
+                               ".includes('the holding brakes hold the arm')", timeout=5000)
+        assert page.text_content("#notice-what").startswith("IDLE")
         assert page.text_content("#notice-fix").startswith("next: itbot hmi enable")
         page.click("#btn-enable")
         assert client.wait_mode(("ENABLED",), 10.0)["mode"] == "ENABLED"
