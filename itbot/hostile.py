@@ -182,6 +182,7 @@ def main(argv: list[str]) -> int:
         datagram_flood(endpoint, args[0])
         return 0
     ctx = zmq.Context()
+    ctx.setsockopt(zmq.LINGER, 0)  # on SIGTERM exit at once: the daemon may be gone with requests unsent
     if attack == "subscribe-big":
         subscribe_big(ctx, endpoint, int(args[0]))
     elif attack == "subscribe-flood":
