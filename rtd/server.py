@@ -587,7 +587,7 @@ _CLOCK_GETTIME = _LIBC.clock_gettime
 _CLOCK_GETTIME.argtypes, _CLOCK_GETTIME.restype = [ctypes.c_int, ctypes.c_void_p], ctypes.c_int
 _CLOCK_MONOTONIC = time.CLOCK_MONOTONIC if hasattr(time, "CLOCK_MONOTONIC") else 1
 _MSG_PEEK, _MSG_DONTWAIT = socket.MSG_PEEK, socket.MSG_DONTWAIT
-ESTOP_DISCARD_MAX = 65536  # datagrams one call may discard before it returns (to see a stop request)
+ESTOP_DISCARD_MAX = 1024  # datagrams one call may discard before it returns (to see a stop request, a flood)
 
 
 @njit
@@ -600,7 +600,7 @@ def estop_arrival_k(poll: Any, recv: Any, clock_gettime: Any, fd: int, pollfd: n
     `state[where[0]]` at once, after noting the e-stops taken so far `state[where[1]]`, the cycle
     counter `state[where[2]]` and the time (CLOCK_MONOTONIC, s) in `noted`; return 1 (0 without a
     flag to set). Any other datagram takes a token of the error-reply bucket (`bucket`: tokens, last
-    refill s, rate /s, discarded count) and returns 0 for the Python side to answer; with no token
+    refill s, rate /s, discarded count, burst) and returns 0 for the Python side to answer; with no token
     left it is read and discarded here (counted), at the cost of one recv, and the next one looked
     at. The datagram returned on stays queued (MSG_PEEK). -1: nothing (any more) waiting."""
     pollfd[0] = fd | (1 << 32)  # struct pollfd {int fd; short events = POLLIN; short revents = 0}
@@ -624,7 +624,7 @@ def estop_arrival_k(poll: Any, recv: Any, clock_gettime: Any, fd: int, pollfd: n
             state[where[0]] = 1.0
             noted[2] = now
             return 1
-        bucket[0] = min(bucket[2], bucket[0] + (now - bucket[1]) * bucket[2])
+        bucket[0] = min(bucket[4], bucket[0] + (now - bucket[1]) * bucket[2])
         bucket[1] = now
         if bucket[0] >= 1.0:
             bucket[0] -= 1.0
@@ -646,8 +646,47 @@ class EstopFlag:
     cycle: int
 
 SO_TIMESTAMPNS = 35  # Linux (asm-generic/socket.h): the kernel's receive time of each datagram
-ESTOP_ERROR_RATE = 50.0  # error replies per second at most (and the burst); beyond, refused unanswered
+SO_ATTACH_FILTER, SO_DETACH_FILTER = 26, 27  # Linux (asm-generic/socket.h): a socket's classic BPF filter
+ESTOP_FLOOD_HOLD_S = 1.0  # s: how long a flood's refusals are dropped in the kernel before looking again
+ESTOP_ERROR_RATE = 50.0  # error replies per second at most; beyond, refused unanswered
+ESTOP_ERROR_BURST = 5.0  # error replies back to back at most: an e-stop behind them waits for each
 ESTOP_RECEIVE_BUFFER = 256 << 10  # bytes the kernel queues for the socket; beyond, datagrams are dropped
+
+
+class _SockFilter(ctypes.Structure):
+    """struct sock_filter: one classic BPF instruction (linux/filter.h)."""
+
+    _fields_ = [("code", ctypes.c_uint16), ("jt", ctypes.c_uint8), ("jf", ctypes.c_uint8),
+                ("k", ctypes.c_uint32)]
+
+
+class _SockFprog(ctypes.Structure):
+    """struct sock_fprog: a program's length and its instructions (linux/filter.h)."""
+
+    _fields_ = [("len", ctypes.c_ushort), ("filter", ctypes.POINTER(_SockFilter))]
+
+
+def estop_only_filter(first_entry: bytes = ESTOP_FIRST_ENTRY.tobytes()) -> ctypes.Array:
+    """A classic BPF program (Linux `socket(7)` SO_ATTACH_FILTER, `filter.txt`) that keeps a UDP
+    datagram only when it begins as `estop_arrival_k` recognises an e-stop: a msgpack fixmap header
+    (0x81-0x8F), then `first_entry`. On a UDP socket the program sees the datagram from its UDP header,
+    so the payload starts at byte 8; a datagram too short for a load is dropped by the kernel."""
+    udp_header = 8
+    drop = "drop"
+    program: list[tuple[int, Any, Any, int]] = [
+        (0x30, 0, 0, udp_header),  # ld  [8]  (BPF_LD | BPF_B | BPF_ABS)
+        (0x35, 0, drop, 0x81),     # jge #0x81, next, drop
+        (0x25, drop, 0, 0x8F),     # jgt #0x8f, drop, next
+    ]
+    for i, byte in enumerate(first_entry):
+        program += [(0x30, 0, 0, udp_header + 1 + i), (0x15, 0, drop, byte)]  # ld [8 + 1 + i]; jeq #byte
+    program += [(0x06, 0, 0, 0xFFFFFFFF), (0x06, 0, 0, 0)]  # ret #everything (keep); ret #0 (drop)
+    end = len(program) - 1
+    instructions = (_SockFilter * len(program))()
+    for i, (code, jt, jf, k) in enumerate(program):
+        to_drop = end - i - 1  # jumps count the instructions they skip
+        instructions[i] = _SockFilter(code, to_drop if jt == drop else jt, to_drop if jf == drop else jf, k)
+    return instructions
 
 
 def estop_datagram_endpoint(setting: str, command_endpoint: str) -> str | None:
@@ -698,7 +737,8 @@ class EstopDatagramServer:
         self._noted = np.zeros(3)
         self._state = flag.state if flag else np.zeros(1)
         self._where = np.array([flag.request, flag.taken, flag.cycle, 1] if flag else [0, 0, 0, 0], np.int64)
-        self._bucket = np.array([ESTOP_ERROR_RATE, time.monotonic(), ESTOP_ERROR_RATE, 0.0])
+        self._bucket = np.array([ESTOP_ERROR_BURST, time.monotonic(), ESTOP_ERROR_RATE, 0.0,
+                                 ESTOP_ERROR_BURST])
         self.priority = priority  # SCHED_FIFO priority of its thread (the daemon's --priority - 1)
         self.priority_applied: str | None = None
         self._address = udp_address(endpoint)
@@ -711,6 +751,10 @@ class EstopDatagramServer:
         self.estops = 0
         self.refused: Counter[str] = Counter()
         self.kernel_timestamps = False
+        self._estop_only = estop_only_filter() if sys.platform.startswith("linux") else None
+        self._filtered_until: float | None = None  # time.monotonic() at which the flood filter comes off
+        self._discards_seen = 0.0
+        self.floods = 0  # times the flood filter went on
 
     def start(self) -> None:
         """Bind in the caller's thread (a busy port raises BindError here), then serve in a new one."""
@@ -751,7 +795,8 @@ class EstopDatagramServer:
         with self._count:
             return {"endpoint": self.endpoint, "datagrams": self.datagrams + unanswered,
                     "estops": self.estops, "refused": dict(self.refused), "unanswered": unanswered,
-                    "kernel_timestamps": self.kernel_timestamps, "priority": self.priority_applied}
+                    "kernel_timestamps": self.kernel_timestamps, "priority": self.priority_applied,
+                    "floods": self.floods, "flood_filter_on": self._filtered_until is not None}
 
     def _serve(self) -> None:
         sock = self._socket
@@ -761,6 +806,7 @@ class EstopDatagramServer:
         try:
             while not self._worker.stopping.is_set():
                 arrived = self._wait_arrival(timeout_ms)
+                self._watch_flood(sock)
                 if arrived < 0:
                     continue
                 preflagged = (float(self._noted[0]), int(self._noted[1]), float(self._noted[2])) \
@@ -774,6 +820,29 @@ class EstopDatagramServer:
         finally:
             sock.close()
             self._socket = None
+
+    def _watch_flood(self, sock: socket.socket) -> None:
+        """A datagram discarded unanswered means refusals came faster than the error-reply rate: a
+        flood. For ESTOP_FLOOD_HOLD_S the kernel then drops whatever is not an e-stop before it is
+        queued (`estop_only_filter`), so the flood costs this thread nothing and the rest of the
+        daemon (the RT loop's interpreter lock among it) no core; then the filter comes off and the
+        rate decides again. E-stops pass throughout, so none waits behind the flood's datagrams."""
+        if self._estop_only is None:
+            return
+        now = time.monotonic()
+        if self._filtered_until is not None:
+            if now >= self._filtered_until:
+                sock.setsockopt(socket.SOL_SOCKET, SO_DETACH_FILTER, 0)
+                self._filtered_until = None
+                self._discards_seen = float(self._bucket[3])
+                self._bucket[0:2] = 1.0, now  # one refusal, not a burst saved up while filtered
+            return
+        if self._bucket[3] > self._discards_seen:
+            program = _SockFprog(len(self._estop_only), self._estop_only)
+            sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, bytes(program))
+            self._filtered_until = now + ESTOP_FLOOD_HOLD_S
+            with self._count:
+                self.floods += 1
 
     def _wait_arrival(self, timeout_ms: int) -> int:
         """`estop_arrival_k` on this socket: 1 an e-stop is waiting and the flag is set, 0 a datagram

@@ -128,7 +128,8 @@ def test_a_flood_on_the_estop_port_is_refused_and_its_estops_still_latch(d):
     assert all(r["mode"] == "ESTOP" for r in results) and after["mode"] == "ESTOP"
     datagrams = after["estop_datagrams"]
     assert datagrams["estops"] - before["estop_datagrams"]["estops"] >= 5  # (resends count too)
-    assert datagrams["unanswered"] > 100 and datagrams["refused"]["BAD_REQUEST"] > 0
+    assert datagrams["refused"]["BAD_REQUEST"] > 0 and datagrams["unanswered"] > 0  # the rate held
+    assert datagrams["floods"] >= 1  # and then the kernel dropped the rest
     assert after["commands"]["urgent"] == before["commands"]["urgent"]  # none fell back to the command socket
     assert after["running"]
 

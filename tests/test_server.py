@@ -3,6 +3,7 @@ threads that answer what (an e-stop never waits), order per client, bounds."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import socket
 import threading
@@ -566,26 +567,68 @@ def test_an_estop_datagram_with_a_bad_rest_still_stops_and_says_what_was_wrong(s
     assert datagrams.stats()["refused"] == {code: 1} and datagrams.stats()["estops"] == 1
 
 
-def test_a_garbage_flood_on_the_estop_endpoint_is_read_not_answered_and_an_estop_still_latches(stuck):
+def wait_for(predicate, timeout=3.0):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+
+
+def test_a_garbage_flood_on_the_estop_endpoint_is_dropped_in_the_kernel_and_an_estop_still_latches(
+        stuck, monkeypatch):
+    """Refusals beyond the error-reply rate are discarded unread; the first such discard puts the
+    e-stop-only filter on the socket, so the kernel drops the rest of the flood before it is queued
+    (the thread sees none of it) while e-stops pass; after ESTOP_FLOOD_HOLD_S refusals are answered
+    again."""
+    monkeypatch.setattr(server_module, "ESTOP_FLOOD_HOLD_S", 0.5)
     daemon, _, datagrams, udp, _ = stuck
     flood = 200
     for k in range(flood):
         udp.send(b"\xc1 %d" % k)
-    reply = datagram_call(udp, {"cmd": "status", "id": 1})  # the first error reply (the rest queue up)
-    assert reply["error"]["code"] == P.BAD_REQUEST
-    udp.send(msgpack.packb({"cmd": "estop", "id": 77}))
-    answered, latched = 1, None
-    while latched is None:
-        reply = msgpack.unpackb(udp.recv(65536), raw=False)
-        if reply["ok"]:
-            latched = reply
-        else:
-            answered += 1
-    assert latched["id"] == 77 and daemon.mode == S.MODE_ESTOP
+    wait_for(lambda: datagrams.stats()["datagrams"] == flood)
     stats = datagrams.stats()
-    assert stats["datagrams"] == flood + 2 and stats["refused"][P.BAD_REQUEST] == answered
-    assert stats["unanswered"] == flood + 1 - answered > 0  # beyond the error-reply rate: discarded unread
-    assert answered <= server_module.ESTOP_ERROR_RATE * 2 + 10 and stats["estops"] == 1
+    assert stats["floods"] == 1 and stats["flood_filter_on"]
+    answered = stats["refused"][P.BAD_REQUEST]
+    assert stats["unanswered"] == flood - answered > 0  # beyond the error-reply rate: discarded unread
+    assert answered <= server_module.ESTOP_ERROR_RATE + 10
+    for k in range(100):  # while the filter is on, the kernel drops these: never read, never answered
+        udp.send(msgpack.packb({"cmd": "status", "id": k}))
+    udp.send(msgpack.packb({"cmd": "estop", "id": 77}))
+    replies = []
+    while not replies or not replies[-1]["ok"]:
+        replies.append(msgpack.unpackb(udp.recv(65536), raw=False))
+    assert replies[-1]["id"] == 77 and daemon.mode == S.MODE_ESTOP
+    assert len(replies) - 1 == answered  # the replies before it: the flood's first refusals, no status
+    assert datagrams.stats()["datagrams"] == flood + 1 and datagrams.stats()["estops"] == 1
+    wait_for(lambda: not datagrams.stats()["flood_filter_on"], 0.5 + 1.0)  # the poll's wake-up: 50 ms
+    reply = datagram_call(udp, {"cmd": "status", "id": 5})  # off again: refusals answered
+    assert reply["id"] == 5 and reply["error"]["code"] == P.BAD_REQUEST
+
+
+def test_the_estop_only_filter_keeps_estops_and_drops_everything_else():
+    """The BPF program alone, on a plain UDP socket: what `estop_arrival_k` counts as an e-stop (a
+    fixmap beginning with cmd = "estop") passes; other commands, garbage, short and empty datagrams,
+    and an e-stop that is not a map do not."""
+    program = server_module.estop_only_filter()
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.2)
+    rx.setsockopt(socket.SOL_SOCKET, server_module.SO_ATTACH_FILTER,
+                  bytes(server_module._SockFprog(len(program), program)))
+    kept = [msgpack.packb({"cmd": "estop"}),
+            msgpack.packb({"cmd": "estop", "id": 3, "args": {"reason": "x"}})]
+    dropped = [msgpack.packb({"cmd": "status"}), msgpack.packb({"id": 1, "cmd": "estop"}), b"\xc1garbage",
+               b"", b"\x81", msgpack.packb(["estop"]), msgpack.packb({"cmd": "estopX"})[:-1]]
+    for frame in dropped + kept:
+        tx.sendto(frame, rx.getsockname())
+    received = []
+    with contextlib.suppress(socket.timeout):
+        while True:
+            received.append(rx.recv(65536))
+    rx.close()
+    tx.close()
+    assert received == kept
 
 
 def test_estop_datagrams_waiting_behind_a_slow_latch_are_each_latched_and_answered(stuck):
@@ -666,6 +709,7 @@ def test_random_datagrams_never_reach_the_handler_unless_their_cmd_is_estop(stuc
     flipped, appended): every datagram is read and counted, the thread survives, and the handler
     sees an e-stop exactly for those whose `cmd` the peek reads as estop."""
     daemon, _, datagrams, udp, _ = stuck
+    datagrams._estop_only = None  # every datagram must be read here: no kernel filter in a flood
     rng = np.random.default_rng(14)
     valid = msgpack.packb({"cmd": "estop", "id": 1, "client": "fuzz", "args": {"reason": "r"}})
     frames = [rng.bytes(int(rng.integers(1, 64))) for _ in range(100)]
