@@ -71,6 +71,7 @@ from rt_core.plant import (
     PlantError,
     new_sensors,
 )
+from wire.layout import Field, Layout
 
 # What `inject_sensor_fault` breaks (joint None: both joints); FAULTS adds the simulated hand.
 SENSOR_FAULTS = {
@@ -86,15 +87,27 @@ SENSOR_FAULTS = {
 }
 
 # The plant's own registers V (float64), read by `exchange_k`: the injected faults and the fidelity.
-V_FREEZE = 0  # 2: 1.0 while the joint's reading is frozen
-V_FROZEN = 2  # 2: the reading it is frozen at (counts; rad in the ideal fidelity)
-V_BAD = 4  # 2: 0.0 = sane, else the non-finite value the joint reports (NaN or inf)
-V_OFFSET = 6  # 2: counts added to the joint's reading ("jump", like missed hall edges)
-V_STALE = 8  # 1.0: no fresh sample (the plant keeps moving)
-V_DRIVE_FAULT = 9  # 1.0: the drives report a fault, hold no torque and drop their brake outputs
-V_IDEAL = 10  # 1.0: the ideal fidelity
-V_STATUS = 11  # the drives' status word while no drive fault is injected
-V_SIZE = 12
+# Per joint, joint 2 at the joint-1 index + 1.
+FAULT_REGISTERS = Layout("virtual plant registers V", (
+    Field("freeze", 2, "-", "1.0 while the joint's reading is frozen"),
+    Field("frozen", 2, "counts", "the reading it is frozen at (rad in the ideal fidelity)"),
+    Field("bad", 2, "-", "0.0 = sane, else the non-finite value the joint reports (NaN or inf)"),
+    Field("offset", 2, "counts", "added to the joint's reading (\"jump\", like missed hall edges)"),
+    Field("stale", 1, "-", "1.0: no fresh sample (the plant keeps moving)"),
+    Field("drive_fault", 1, "-", "1.0: the drives report a fault, hold no torque and drop their brake "
+          "outputs"),
+    Field("ideal", 1, "-", "1.0: the ideal fidelity"),
+    Field("status", 1, "-", "the drives' CiA 402 status word while no drive fault is injected"),
+))
+V_FREEZE = FAULT_REGISTERS.offset("freeze")
+V_FROZEN = FAULT_REGISTERS.offset("frozen")
+V_BAD = FAULT_REGISTERS.offset("bad")
+V_OFFSET = FAULT_REGISTERS.offset("offset")
+V_STALE = FAULT_REGISTERS.offset("stale")
+V_DRIVE_FAULT = FAULT_REGISTERS.offset("drive_fault")
+V_IDEAL = FAULT_REGISTERS.offset("ideal")
+V_STATUS = FAULT_REGISTERS.offset("status")
+V_SIZE = FAULT_REGISTERS.size
 
 
 @njit

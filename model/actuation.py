@@ -13,16 +13,24 @@ import numpy as np
 
 from model.jit import njit
 from model.params import DEFAULT_PARAMS, ItbotParams
+from wire.layout import Field, Layout
 
-A_TPA1 = 0  # joint-1 torque per motor ampere, kt * N * efficiency (N m / A)
-A_TPA2 = 1
-A_DIR1 = 2  # wiring direction, +1 or -1
-A_DIR2 = 3
-A_IMAX1 = 4  # peak current limit (A)
-A_IMAX2 = 5
-A_TAUMAX1 = 6  # joint torque at the peak current limit (N m)
-A_TAUMAX2 = 7
-A_SIZE = 8
+# The packed conversion constants A (pack_actuation), per joint (joint 2 at the joint-1 index + 1).
+ACTUATION_CONSTANTS = Layout("actuation constants A", (
+    Field("tpa", 2, "N*m/A", "joint torque per motor ampere, kt * N * efficiency"),
+    Field("dir", 2, "-", "wiring direction, +1 or -1: motor current = DIR tau / TPA"),
+    Field("imax", 2, "A", "peak current limit"),
+    Field("taumax", 2, "N*m", "joint torque at the peak current limit, IMAX * TPA"),
+))
+A_TPA1 = ACTUATION_CONSTANTS.offset("tpa")
+A_TPA2 = A_TPA1 + 1
+A_DIR1 = ACTUATION_CONSTANTS.offset("dir")
+A_DIR2 = A_DIR1 + 1
+A_IMAX1 = ACTUATION_CONSTANTS.offset("imax")
+A_IMAX2 = A_IMAX1 + 1
+A_TAUMAX1 = ACTUATION_CONSTANTS.offset("taumax")
+A_TAUMAX2 = A_TAUMAX1 + 1
+A_SIZE = ACTUATION_CONSTANTS.size
 
 
 def pack_actuation(params: ItbotParams | None = None) -> np.ndarray:

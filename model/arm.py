@@ -25,18 +25,29 @@ from numpy.typing import ArrayLike
 
 from model.jit import njit
 from model.params import DEFAULT_PARAMS, ItbotParams
+from wire.layout import Field, Layout
 
-# Layout of the packed model vector P (indices are compile-time constants in the kernels).
-P_L1 = 0  # link 1 length (m)
-P_L2 = 1  # link 2 length (m)
-P_A = 2  # I1 + I2 + m1 x1^2 + m2 (l1^2 + x2^2) + mp (l1^2 + l2^2)  (kg m^2; mp = payload)
-P_B = 3  # m2 l1 x2 + mp l1 l2  (kg m^2)
-P_D = 4  # I2 + m2 x2^2 + mp l2^2  (kg m^2)
-P_G1 = 5  # g (m1 x1 + (m2 + mp) l1), zero when mounted horizontally  (N m)
-P_G2 = 6  # g (m2 x2 + mp l2), zero when mounted horizontally  (N m)
-P_JR1 = 7  # reflected rotor inertia at joint 1, or 0  (kg m^2)
-P_JR2 = 8  # reflected rotor inertia at joint 2, or 0  (kg m^2)
-P_SIZE = 9
+# The packed model vector P (pack_model), in the controller's coordinates; payload mp at the end of
+# link 2, link k's mass m_k at x_k from its joint, I_k its inertia about its centre of mass.
+ARM_MODEL = Layout("arm model P", (
+    Field("l", 2, "m", "link lengths l1, l2"),
+    Field("a", 1, "kg*m^2", "I1 + I2 + m1 x1^2 + m2 (l1^2 + x2^2) + mp (l1^2 + l2^2)"),
+    Field("b", 1, "kg*m^2", "m2 l1 x2 + mp l1 l2: the coupling of M(q) through cos theta2"),
+    Field("d", 1, "kg*m^2", "I2 + m2 x2^2 + mp l2^2"),
+    Field("g", 2, "N*m", "gravity amplitudes g (m1 x1 + (m2 + mp) l1), g (m2 x2 + mp l2); zero when "
+          "mounted horizontally"),
+    Field("jr", 2, "kg*m^2", "reflected rotor inertia N^2 J_rotor per joint, or 0 (include_rotor=False)"),
+))
+P_L1 = ARM_MODEL.offset("l")  # index constants: compile-time ints for the kernels
+P_L2 = P_L1 + 1
+P_A = ARM_MODEL.offset("a")
+P_B = ARM_MODEL.offset("b")
+P_D = ARM_MODEL.offset("d")
+P_G1 = ARM_MODEL.offset("g")
+P_G2 = P_G1 + 1
+P_JR1 = ARM_MODEL.offset("jr")
+P_JR2 = P_JR1 + 1
+P_SIZE = ARM_MODEL.size
 
 HALF_PI = 0.5 * math.pi
 

@@ -49,40 +49,87 @@ import numpy as np
 
 from model.jit import njit
 from model.params import param_field
+from wire.layout import Field, Layout
 
-# Layout of the packed interaction vector I.
-I_K = 0  # stiffness (N/m)
-I_B = 1  # damping (N s/m)
-I_REST_X = 2  # rest posture (m)
-I_REST_Y = 3
-I_TONE_DEPTH = 4  # relative stiffness/damping modulation (-)
-I_TONE_OMEGA = 5  # 2 pi / tone period (rad/s)
-I_CAPTURE = 6  # capture radius r: within it the intent's pull fades like a spring (m)
-I_TREMOR_AMP = 7  # (N)
-I_TREMOR_OMEGA = 8  # (rad/s)
-I_TREMOR_PHASE = 9  # (rad)
-I_TREMOR_UX = 10  # tremor direction (unit vector)
-I_TREMOR_UY = 11
-I_F_MAX = 12  # force limit (N)
-I_HORIZON = 13  # burst schedule period (s)
-I_N_BURSTS = 14
-I_TARGET_X = 15  # the far target (m); the other target is the rest posture
-I_TARGET_Y = 16
-I_CAPABILITY = 17  # c (-)
-I_CUE_MOVE = 18  # s
-I_CUE_DWELL = 19  # s
-I_CUE_START = 20  # s
-I_CUE_K = 21  # N/m
-I_CUE_B = 22  # N s/m
-I_VOL_MAX = 23  # N
-I_FATIGUE_FLOOR = 24  # (-)
-I_FATIGUE_N = 25  # repetitions
-I_SPAS_B = 26  # N s/m
-I_SPAS_SPEED = 27  # m/s
-I_BURSTS = 28  # then MAX_BURSTS rows of BURST_ROW: start s, duration s, peak force N, target x m, target y m
-BURST_ROW = 5
+# One reaching intent of the burst schedule: a row of `burst_schedule`, and of I's `bursts` field.
+BURST = Layout("intent row", (
+    Field("start", 1, "s", "start within the horizon"),
+    Field("duration", 1, "s", "length of the bell-shaped pulse"),
+    Field("force", 1, "N", "peak pull"),
+    Field("target_x", 1, "m", "the point pulled toward: the far target or the rest posture"),
+    Field("target_y", 1, "m", "as target_x, y"),
+))
+BURST_START = BURST.offset("start")
+BURST_DURATION = BURST.offset("duration")
+BURST_FORCE = BURST.offset("force")
+BURST_TARGET_X = BURST.offset("target_x")
+BURST_TARGET_Y = BURST.offset("target_y")
+BURST_ROW = BURST.size
 MAX_BURSTS = 256
-I_SIZE = I_BURSTS + BURST_ROW * MAX_BURSTS
+
+# The packed interaction vector I (pack_interaction), base frame.
+INTERACTION = Layout("patient model I", (
+    Field("k", 1, "N/m", "passive stiffness toward the rest posture"),
+    Field("b", 1, "N*s/m", "passive damping"),
+    Field("rest_x", 1, "m", "rest posture"),
+    Field("rest_y", 1, "m", "rest posture"),
+    Field("tone_depth", 1, "-", "relative stiffness/damping modulation"),
+    Field("tone_omega", 1, "rad/s", "2 pi / tone period"),
+    Field("capture", 1, "m", "capture radius r: within it the intent's pull fades like a spring"),
+    Field("tremor_amp", 1, "N", "tremor amplitude"),
+    Field("tremor_omega", 1, "rad/s", "2 pi tremor frequency"),
+    Field("tremor_phase", 1, "rad", "tremor phase, drawn from the seed"),
+    Field("tremor_ux", 1, "-", "tremor direction, unit vector x"),
+    Field("tremor_uy", 1, "-", "tremor direction, unit vector y"),
+    Field("f_max", 1, "N", "force limit"),
+    Field("horizon", 1, "s", "burst schedule period"),
+    Field("n_bursts", 1, "-", "intents in the schedule (whole number, <= MAX_BURSTS)"),
+    Field("target_x", 1, "m", "the far target; the other target is the rest posture"),
+    Field("target_y", 1, "m", "the far target"),
+    Field("capability", 1, "-", "c: share of the cued movement the patient produces"),
+    Field("cue_move", 1, "s", "one-way reach time of the cue"),
+    Field("cue_dwell", 1, "s", "dwell at each end of the cue"),
+    Field("cue_start", 1, "s", "when the cue starts"),
+    Field("cue_k", 1, "N/m", "stiffness of the voluntary controller toward the cue"),
+    Field("cue_b", 1, "N*s/m", "its damping toward the cue's velocity"),
+    Field("vol_max", 1, "N", "largest voluntary force at c = 1"),
+    Field("fatigue_floor", 1, "-", "capability left after many repetitions, as a share"),
+    Field("fatigue_n", 1, "-", "repetitions over which the capability decays by 1/e toward the floor"),
+    Field("spas_b", 1, "N*s/m", "spastic damping above the speed threshold"),
+    Field("spas_speed", 1, "m/s", "speed threshold of the spastic resistance"),
+    Field("bursts", BURST_ROW * MAX_BURSTS, "s, s, N, m, m", "MAX_BURSTS rows of BURST, the first "
+          "n_bursts used"),
+))
+I_K = INTERACTION.offset("k")
+I_B = INTERACTION.offset("b")
+I_REST_X = INTERACTION.offset("rest_x")
+I_REST_Y = INTERACTION.offset("rest_y")
+I_TONE_DEPTH = INTERACTION.offset("tone_depth")
+I_TONE_OMEGA = INTERACTION.offset("tone_omega")
+I_CAPTURE = INTERACTION.offset("capture")
+I_TREMOR_AMP = INTERACTION.offset("tremor_amp")
+I_TREMOR_OMEGA = INTERACTION.offset("tremor_omega")
+I_TREMOR_PHASE = INTERACTION.offset("tremor_phase")
+I_TREMOR_UX = INTERACTION.offset("tremor_ux")
+I_TREMOR_UY = INTERACTION.offset("tremor_uy")
+I_F_MAX = INTERACTION.offset("f_max")
+I_HORIZON = INTERACTION.offset("horizon")
+I_N_BURSTS = INTERACTION.offset("n_bursts")
+I_TARGET_X = INTERACTION.offset("target_x")
+I_TARGET_Y = INTERACTION.offset("target_y")
+I_CAPABILITY = INTERACTION.offset("capability")
+I_CUE_MOVE = INTERACTION.offset("cue_move")
+I_CUE_DWELL = INTERACTION.offset("cue_dwell")
+I_CUE_START = INTERACTION.offset("cue_start")
+I_CUE_K = INTERACTION.offset("cue_k")
+I_CUE_B = INTERACTION.offset("cue_b")
+I_VOL_MAX = INTERACTION.offset("vol_max")
+I_FATIGUE_FLOOR = INTERACTION.offset("fatigue_floor")
+I_FATIGUE_N = INTERACTION.offset("fatigue_n")
+I_SPAS_B = INTERACTION.offset("spas_b")
+I_SPAS_SPEED = INTERACTION.offset("spas_speed")
+I_BURSTS = INTERACTION.offset("bursts")
+I_SIZE = INTERACTION.size
 
 _A = "assumption"
 _ANY_SIGN = {"rest_x", "rest_y", "target_x", "target_y", "tremor_angle"}
@@ -313,13 +360,13 @@ def interaction_force_k(I: np.ndarray, t: float, x: float, y: float, vx: float, 
     tm = t % I[I_HORIZON]
     for i in range(int(I[I_N_BURSTS])):
         row = I_BURSTS + BURST_ROW * i
-        start = I[row]
+        start = I[row + BURST_START]
         if start > tm:
             break
-        duration = I[row + 1]
+        duration = I[row + BURST_DURATION]
         if tm < start + duration:  # intents never overlap: gaps are >= 0
-            a = I[row + 2] * intent_pulse_k((tm - start) / duration)
-            dx, dy = I[row + 3] - x, I[row + 4] - y
+            a = I[row + BURST_FORCE] * intent_pulse_k((tm - start) / duration)
+            dx, dy = I[row + BURST_TARGET_X] - x, I[row + BURST_TARGET_Y] - y
             pull = a / math.sqrt(dx * dx + dy * dy + I[I_CAPTURE] * I[I_CAPTURE])
             fx += pull * dx
             fy += pull * dy

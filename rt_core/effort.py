@@ -42,14 +42,23 @@ from rt_core.dfk import S_P
 from wire.layout import Field, Layout
 
 # E: constants of the estimate.
-E_MODEL = 0  # P_SIZE entries: the model the estimate inverts (model.arm layout)
-E_FV = E_MODEL + P_SIZE  # 2: viscous joint friction (N m s/rad)
-E_FC = E_FV + 2  # 2: Coulomb joint friction (N m)
-E_FEPS = E_FC + 2  # Coulomb regularisation speed of the estimate (rad/s)
-E_ALPHA = E_FEPS + 1  # per-cycle gain of the first-order smoothing stage, 1 - exp(-w T)
-E_EQ = E_ALPHA + 1  # 5: the equaliser's discrete section b0, b1, b2, a1, a2 (a0 = 1)
-E_DETMIN = E_EQ + 5  # |det J| below which the handle force is not reported (m^2)
-E_SIZE = E_DETMIN + 1
+EFFORT_CONSTANTS = Layout("patient-effort constants E", (
+    Field("model", P_SIZE, "-", "the model the estimate inverts (model.arm.ARM_MODEL)"),
+    Field("fv", 2, "N*m*s/rad", "viscous joint friction"),
+    Field("fc", 2, "N*m", "Coulomb joint friction"),
+    Field("feps", 1, "rad/s", "Coulomb regularisation speed of the estimate"),
+    Field("alpha", 1, "-", "per-cycle gain of the first-order smoothing stage, 1 - exp(-w T)"),
+    Field("eq", 5, "-", "the equaliser's discrete section b0, b1, b2, a1, a2 (a0 = 1)"),
+    Field("detmin", 1, "m^2", "|det J| below which the handle force is not reported"),
+))
+E_MODEL = EFFORT_CONSTANTS.offset("model")
+E_FV = EFFORT_CONSTANTS.offset("fv")
+E_FC = EFFORT_CONSTANTS.offset("fc")
+E_FEPS = EFFORT_CONSTANTS.offset("feps")
+E_ALPHA = EFFORT_CONSTANTS.offset("alpha")
+E_EQ = EFFORT_CONSTANTS.offset("eq")
+E_DETMIN = EFFORT_CONSTANTS.offset("detmin")
+E_SIZE = EFFORT_CONSTANTS.size
 
 # W: state of the equaliser and the smoothing stage (per joint) and whether they are seeded.
 EFFORT_STATE = Layout("patient-effort smoothing state W", (

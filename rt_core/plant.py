@@ -92,10 +92,14 @@ BRAKE_ENGAGED = 1.0  # SENS_BRAKE*: the brake clamps (or the plant cannot tell i
 # What `exchange` sends. Backends read the slots they implement; a plant without a brake output
 # ignores ACT_BRAKE. A caller may pass only the two torques (float64[2]): the brake command then stays
 # as it was (engaged from open(), as spring-applied brakes are with the power off).
-ACT_TAU1 = 0  # joint-1 torque setpoint (N m)
-ACT_TAU2 = 1
-ACT_BRAKE = 2  # holding brakes of both joints: 1.0 = release (energise the coils), 0.0 = engage
-ACT_SIZE = 3
+ACTUATION = Layout("actuation vector", (
+    Field("tau", 2, "N*m", "joint torque setpoints"),
+    Field("brake", 1, "-", "holding brakes of both joints: 1.0 = release (energise the coils), 0.0 = engage"),
+))
+ACT_TAU1 = ACTUATION.offset("tau")
+ACT_TAU2 = ACT_TAU1 + 1
+ACT_BRAKE = ACTUATION.offset("brake")
+ACT_SIZE = ACTUATION.size
 
 EFFORT_CURRENT = 0.0  # SENS_EFFORT* are measured motor currents (A)
 EFFORT_TORQUE = 1.0  # SENS_EFFORT* are joint torques actual (N m), e.g. CiA 402 0x6077 scaled

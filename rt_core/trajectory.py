@@ -24,10 +24,25 @@ from numpy.typing import ArrayLike
 from model.arm import UnreachableError, fk_k, inverse_kinematics, jacobian_k, pack_model
 from model.jit import njit
 from model.params import ItbotParams
+from wire.layout import Field, Layout
 
-# Columns of ref_array(): the per-cycle reference sample the compiled RT step reads.
-REF_Q1, REF_DQ1, REF_DDQ1, REF_Q2, REF_DQ2, REF_DDQ2 = range(6)
-REF_SIZE = 6
+# Columns of ref_array(): the per-cycle reference sample the compiled RT step reads, one block of
+# three per joint (joint j's starts at 3 j: the cycle and the simulator index it so).
+REFERENCE = Layout("reference sample", (
+    Field("q1", 1, "rad", "joint-1 angle"),
+    Field("dq1", 1, "rad/s", "joint-1 velocity"),
+    Field("ddq1", 1, "rad/s^2", "joint-1 acceleration"),
+    Field("q2", 1, "rad", "joint-2 angle"),
+    Field("dq2", 1, "rad/s", "joint-2 velocity"),
+    Field("ddq2", 1, "rad/s^2", "joint-2 acceleration"),
+))
+REF_Q1 = REFERENCE.offset("q1")
+REF_DQ1 = REFERENCE.offset("dq1")
+REF_DDQ1 = REFERENCE.offset("ddq1")
+REF_Q2 = REFERENCE.offset("q2")
+REF_DQ2 = REFERENCE.offset("dq2")
+REF_DDQ2 = REFERENCE.offset("ddq2")
+REF_SIZE = REFERENCE.size
 
 MAX_DURATION = 900.0
 """Longest trajectory (s): 15 min of therapy, 900k samples, ~80 MB with every array."""
@@ -132,10 +147,10 @@ class Trajectory:
         written into `out` (N, 6) when given (the task builder's shared buffer)."""
         if out is None:
             out = np.empty((len(self), REF_SIZE))
-        for j, col in enumerate((REF_Q1, REF_Q2)):
-            out[:, col] = self.q[:, j]
-            out[:, col + 1] = self.dq[:, j]
-            out[:, col + 2] = self.ddq[:, j]
+        for j, (q, dq, ddq) in enumerate(((REF_Q1, REF_DQ1, REF_DDQ1), (REF_Q2, REF_DQ2, REF_DDQ2))):
+            out[:, q] = self.q[:, j]
+            out[:, dq] = self.dq[:, j]
+            out[:, ddq] = self.ddq[:, j]
         return out
 
 

@@ -1,6 +1,7 @@
 """The package layering of docs/ARCHITECTURE.md, checked on the source (every import, even lazy ones
-inside functions) with no exception list: `model` and `wire` at the bottom, the RT tier `rt_core` and
-the FPGA emulation `fpga_sim` on `model` (and `wire` for the codes they share), `drivers` on both,
+inside functions) with no exception list: `wire` at the bottom, `model` on it (its flat layouts are
+`wire.layout` declarations), the RT tier `rt_core` and the FPGA emulation `fpga_sim` on `model` (and
+`wire` for the codes they share), `drivers` on both,
 the daemon service `rtd` on `rt_core`, `hmi` on `wire` only, `itbot` on everything. A cycle or a
 shortcut across tiers fails here, and so does a cycle module that pulls in the network stack."""
 
@@ -14,7 +15,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("model", "wire", "rt_core", "fpga_sim", "drivers", "rtd", "hmi", "itbot")
 ALLOWED = {
-    "model": {"model"},
+    "model": {"wire", "model"},
     "wire": {"wire"},
     "rt_core": {"model", "wire", "rt_core"},
     "fpga_sim": {"model", "wire", "fpga_sim"},
@@ -23,7 +24,7 @@ ALLOWED = {
     "hmi": {"wire", "hmi"},
     "itbot": set(PACKAGES),
 }
-LEVEL = {"model": 0, "wire": 0, "rt_core": 1, "fpga_sim": 1, "drivers": 2, "rtd": 2, "hmi": 1, "itbot": 3}
+LEVEL = {"wire": 0, "model": 1, "rt_core": 2, "fpga_sim": 2, "drivers": 3, "rtd": 3, "hmi": 2, "itbot": 4}
 
 
 def imports_of(path: Path) -> set[str]:

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from model.actuation import A_TAUMAX1, pack_actuation
+from model.actuation import ACTUATION_CONSTANTS, pack_actuation
 from model.arm import (
     forward_dynamics,
     forward_dynamics_k,
@@ -345,7 +345,7 @@ def test_saturation_limits_torque_and_the_filter_uses_the_applied_input(measured
     config = PRESETS["tuned"].with_changes(kp=(2000.0, 2000.0), kd=(90.0, 90.0))
     qtrue, outs, _ = run(config, constant_ref(q_ref, n), x0, res=0.0 if measured else RES,
                          measure_dq=measured)
-    tau_max = pack_actuation()[A_TAUMAX1:A_TAUMAX1 + 2]
+    tau_max = ACTUATION_CONSTANTS.view(pack_actuation()).taumax
     assert np.all(np.abs(outs[:, O_TAU:O_TAU + 2]) <= tau_max)
     sat = outs[:, O_SAT:O_SAT + 2] > 0
     assert sat[:50].all() and not sat[-100:].any()

@@ -15,7 +15,7 @@ from closed_loop import Loop
 
 import itbot.sim as sim
 from itbot import scenarios
-from model.arm import jacobian, mass_matrix, pack_model, reflected_inertia
+from model.arm import ARM_MODEL, jacobian, mass_matrix, pack_model, reflected_inertia
 from model.interaction import interaction_preset, pack_interaction
 from model.params import DEFAULT_PARAMS
 from rt_core import control, effort
@@ -52,9 +52,9 @@ def _rms(v):
 def test_handle_force_estimate_tracks_the_patient_force(task, scale):
     unloaded = _run(task, scale, None)
     config = effort.identify_gravity(unloaded.col(sim.LOG_QHAT), unloaded.col(sim.LOG_TAUH))
-    nominal, plant = pack_model(DEFAULT_PARAMS), pack_model(_scaled(scale))
-    for got, k in ((config.gravity_correction1, 5), (config.gravity_correction2, 6)):  # P_G1, P_G2
-        assert got == pytest.approx(plant[k] - nominal[k], abs=0.1 + 0.1 * abs(plant[k] - nominal[k]))
+    step = ARM_MODEL.view(pack_model(_scaled(scale))).g - ARM_MODEL.view(pack_model(DEFAULT_PARAMS)).g
+    for got, want in zip((config.gravity_correction1, config.gravity_correction2), step, strict=True):
+        assert got == pytest.approx(want, abs=0.1 + 0.1 * abs(want))
     res = _run(task, scale, task, config)
     true, est = res.col(sim.LOG_F)[SKIP:], res.col(sim.LOG_FHAT)[SKIP:]
     err = _rms(est - true)
@@ -144,7 +144,6 @@ def test_identify_from_a_recording_and_the_daemon_config_takes_it(tmp_path, caps
     from test_session import write_state_mcap
 
     from itbot.cli import main
-    from model.arm import P_G1, P_G2
     from rtd.config import ConfigError, parse_config
 
     unloaded = _run("repetitive-task", 1.2, None)
@@ -154,12 +153,13 @@ def test_identify_from_a_recording_and_the_daemon_config_takes_it(tmp_path, caps
                             for k in range(len(q))))
     assert main(["params", "--identify", str(path), "--json"]) == 0
     found = json.loads(capsys.readouterr().out)
-    nominal, plant = pack_model(DEFAULT_PARAMS), pack_model(_scaled(1.2))
-    assert found["gravity_correction1"] == pytest.approx(plant[P_G1] - nominal[P_G1], rel=0.15)
-    assert found["gravity_correction2"] == pytest.approx(plant[P_G2] - nominal[P_G2], rel=0.15)
+    nominal, plant = ARM_MODEL.view(pack_model(DEFAULT_PARAMS)), ARM_MODEL.view(pack_model(_scaled(1.2)))
+    assert found["gravity_correction1"] == pytest.approx(plant.g[0] - nominal.g[0], rel=0.15)
+    assert found["gravity_correction2"] == pytest.approx(plant.g[1] - nominal.g[1], rel=0.15)
     cfg = parse_config({"effort": found})
     E = C.RtBuffers(DEFAULT_PARAMS, control.ControllerConfig(), SF.SafetyConfig(), effort=cfg.effort).E
-    assert E[effort.E_MODEL + P_G1] == pytest.approx(nominal[P_G1] + found["gravity_correction1"])
+    inverted = ARM_MODEL.view(effort.EFFORT_CONSTANTS.view(E).model)
+    assert inverted.g[0] == pytest.approx(nominal.g[0] + found["gravity_correction1"])
     for bad, words in (({"gravity_corection1": 1.0}, "gravity_corection1"),
                        ({"smoothing_bandwidth": -1.0}, "> 0"),
                        ({"equaliser_depth": 2.0}, r"equaliser_depth = 2\.0: must be in \(0, 1\]")):

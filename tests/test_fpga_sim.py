@@ -32,7 +32,7 @@ def horizontal(p):
 def clamped_model(p):
     """Rotor inertia so large that nothing moves: back-EMF ~ 0, the electrics seen alone."""
     P = model.pack_model(p)
-    P[model.P_JR1] = P[model.P_JR2] = 1e12
+    P[model.ARM_MODEL.slice("jr")] = 1e12
     return P
 
 

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from model.interaction import (
-    I_TREMOR_PHASE,
+    INTERACTION,
     INTERACTION_PRESETS,
     InteractionConfig,
     burst_schedule,
@@ -56,7 +56,7 @@ def reference_force(c, t, x, y, vx, vy):
     speed = np.hypot(*v)
     if speed > c.spasticity_speed:
         f -= c.spasticity_damping * (speed - c.spasticity_speed) * v / speed
-    phase = pack_interaction(c)[I_TREMOR_PHASE]
+    phase = INTERACTION.view(pack_interaction(c)).tremor_phase
     f += c.tremor_amplitude * math.sin(2 * math.pi * c.tremor_frequency * t + phase) * np.array(
         [math.cos(c.tremor_angle), math.sin(c.tremor_angle)])
     norm = np.hypot(*f)
