@@ -28,7 +28,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -45,7 +44,7 @@ from hmi.launch import free_tcp_endpoint
 from rtd.security import generate_keys
 from rtd.server import HARD_LIMIT_FACTOR
 from wire.protocol import MAX_REQUEST_BYTES, estop_endpoint_for, udp_address
-from wire.worker import start_itbot
+from wire.worker import start_itbot, start_python
 
 CONFIG = """[robot]
 mounting = "horizontal"
@@ -408,8 +407,7 @@ class Scenario:
             o.mark()
 
     def attack(self, argv: list[str]) -> subprocess.Popen:
-        self.attacker = subprocess.Popen([sys.executable, "-m", "itbot.hostile", *argv],
-                                         stdout=subprocess.PIPE, text=True)
+        self.attacker = start_python(["-m", "itbot.hostile", *argv], stdout=subprocess.PIPE, text=True)
         line = self.attacker.stdout.readline().strip()
         if line != "ready":
             raise RuntimeError(f"attacker {argv[0]} did not start: {line!r}")

@@ -38,6 +38,7 @@ from hmi.client import Client
 from hmi.launch import DaemonProcess, free_tcp_endpoint
 from hmi.telemetry import TelemetrySubscriber
 from itbot.loop_benchmark import Q0, bench_config
+from wire.worker import start_python
 
 STATE = "itbot/state"
 SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
@@ -165,7 +166,7 @@ def _burner(percent: float) -> subprocess.Popen:
     busy = max(0.0, min(100.0, percent)) / 100 * 0.01
     code = ("import time\nwhile True:\n    t = time.perf_counter()\n"
             f"    while time.perf_counter() - t < {busy!r}: pass\n    time.sleep({0.01 - busy!r})\n")
-    return subprocess.Popen([sys.executable, "-c", code])
+    return start_python(["-c", code])
 
 
 def _phase(c: Client, daemon: DaemonProcess, recorder: _LoopRecorder, name: str, kind: str,
@@ -179,9 +180,9 @@ def _phase(c: Client, daemon: DaemonProcess, recorder: _LoopRecorder, name: str,
             result["burner_percent"] = round(cpu_share, 1)
         if kind.startswith("bridge"):
             port = free_tcp_endpoint().rsplit(":", 1)[1]
-            helpers.append(subprocess.Popen([sys.executable, "-m", "itbot", "hmi", "foxglove", "--port", port,
-                                             "--telemetry-endpoint", daemon.telemetry_endpoint, "--json"],
-                                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True))
+            helpers.append(start_python(["-m", "itbot", "hmi", "foxglove", "--port", port,
+                                         "--telemetry-endpoint", daemon.telemetry_endpoint, "--json"],
+                                        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True))
             url = json.loads(helpers[0].stdout.readline())["url"]
         cpu0 = [_cpu_seconds(h.pid) for h in helpers]
         self0, started = time.process_time(), time.monotonic()

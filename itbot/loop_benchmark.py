@@ -48,7 +48,7 @@ import numpy as np
 import zmq
 
 from wire.protocol import SeqTracker
-from wire.worker import start_itbot
+from wire.worker import start_itbot, start_python
 
 PERIOD_S = 1e-3
 Q0 = (0.3324, 1.1040)  # rad: the default reach's start point (IK of (0.15, 0.25) m), so the task starts there
@@ -362,9 +362,9 @@ def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, es
             say("      starting the daemon (a first run compiles its kernels) ...")
             c.wait(_ready, ready_timeout_s)
             n = int(round(duration_s / PERIOD_S))
-            naive = subprocess.Popen([python, "-c", "import json; from rt_core.pacer import run_naive_loop; "
-                                      f"print(json.dumps(run_naive_loop({PERIOD_S}, {n})))"],
-                                     stdout=subprocess.PIPE, text=True)
+            naive = start_python(["-c", "import json; from rt_core.pacer import run_naive_loop; "
+                                  f"print(json.dumps(run_naive_loop({PERIOD_S}, {n})))"],
+                                 python=python, stdout=subprocess.PIPE, text=True)
             ref_proc, ref_argv, ref_note = start_reference(histfile, duration_s, priority, reference_cpu(cpu))
             t_start = time.monotonic()
 

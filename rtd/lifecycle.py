@@ -38,10 +38,10 @@ from rtd.security import (
 )
 from rtd.server import CommandServer, EstopDatagramServer, EstopFlag, estop_datagram_endpoint
 from rtd.status import plain_options
+from wire.worker import watch_parent
 
 PHASES = ("exchange", "cycle", "housekeeping")
 WARMUP_EXCHANGES = 5
-PARENT_POLL_S = 0.1
 
 
 class _Shutdown(Exception):
@@ -113,7 +113,7 @@ class DaemonLifecycle:
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
         try:
             if self.parent_pid is not None:
-                threading.Thread(target=self._watch_parent, name="itbot-parent-watch", daemon=True).start()
+                watch_parent(self.parent_pid, self._parent_gone, until=lambda: self._closing)
             self.bind()
             self.builder.start()  # imports the task code while the plant opens
             self._start_plant()
@@ -143,17 +143,13 @@ class DaemonLifecycle:
                   f"max {summary['lateness_max_us']:.0f} us; torque off", file=sys.stderr, flush=True)
         return summary
 
-    def _watch_parent(self) -> None:
-        """SIGTERM to ourselves once `parent_pid` is no longer our parent (it died: we were
-        re-parented); the signal handler then stops the loop or aborts the start-up."""
-        while not self._closing:
-            if os.getppid() != self.parent_pid:
-                if not self.quiet:
-                    print(f"[itbot rt] parent process {self.parent_pid} is gone; stopping (torque off)",
-                          file=sys.stderr, flush=True)
-                os.kill(os.getpid(), signal.SIGTERM)
-                return
-            time.sleep(PARENT_POLL_S)
+    def _parent_gone(self) -> None:
+        """SIGTERM to ourselves: `parent_pid` died (we were re-parented); the signal handler then
+        stops the loop or aborts the start-up."""
+        if not self.quiet:
+            print(f"[itbot rt] parent process {self.parent_pid} is gone; stopping (torque off)",
+                  file=sys.stderr, flush=True)
+        os.kill(os.getpid(), signal.SIGTERM)
 
     def _on_signal(self, signum: int, frame: object) -> None:
         self._stop_requested = True

@@ -22,7 +22,17 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from daemon_process import FPGA_SAFETY, MODE, PHYSICS, TASK, Daemon, assert_gap_free, plant_children, running
+from daemon_process import (
+    FPGA_SAFETY,
+    MODE,
+    PHYSICS,
+    TASK,
+    Daemon,
+    assert_gap_free,
+    children,
+    plant_children,
+    running,
+)
 
 from drivers.can.plant import (
     CAN_FAULT_BUS_OFF,
@@ -490,7 +500,8 @@ LAUNCHER = textwrap.dedent("""
 
 def test_a_launcher_killed_outright_cannot_orphan_its_daemon(tmp_path):
     """`itbot demo` and friends start the daemon with --parent-pid: SIGKILL the launcher (no cleanup
-    runs) and the daemon, now re-parented, stops itself with torque off."""
+    runs) and the daemon, now re-parented, stops itself with torque off; its own child, the task
+    builder, ends with it (its socket to the daemon closes)."""
     config, log = tmp_path / "rt.toml", tmp_path / "daemon.log"
     config.write_text(PHYSICS)
     launcher = subprocess.Popen([sys.executable, "-c", LAUNCHER, str(config), str(log)],
@@ -498,11 +509,13 @@ def test_a_launcher_killed_outright_cannot_orphan_its_daemon(tmp_path):
     try:
         pid = int(launcher.stdout.readline())
         assert running(pid)
+        builders = children(pid)
+        assert builders, "the daemon runs its task builder"
         launcher.kill()
         launcher.wait(10)
         deadline = time.monotonic() + 15
-        while running(pid):
-            assert time.monotonic() < deadline, "the orphaned daemon keeps running"
+        while running(pid) or any(map(running, builders)):
+            assert time.monotonic() < deadline, "the orphaned daemon or its task builder keeps running"
             time.sleep(0.05)
         text = log.read_text()
         assert "parent process" in text and "is gone" in text and "torque off" in text.splitlines()[-1], text

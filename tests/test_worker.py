@@ -1,5 +1,6 @@
 """The shared service-thread life cycle (wire.worker): start once, stop joins, a hung thread is
-reported, and the module stays importable by the HMI (standard library only)."""
+reported, and the module stays importable by the HMI (standard library only); Python children
+started with `start_python` end when their parent is killed outright."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import sys
 import threading
 
 import pytest
+from daemon_process import running
 
 from wire.worker import WorkerThread
 
@@ -78,3 +80,40 @@ def test_worker_imports_only_the_standard_library():
             "print(sorted({'numba', 'numpy', 'zmq', 'msgpack'} & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_python_children_end_when_their_parent_is_killed_outright():
+    """A parent starts a `-c` child and a `-m` child (each would run a minute) with start_python and
+    is SIGKILLed (no clean-up runs): both children notice within a few polls and end. While the
+    parent lives they keep running, and the `-m` child gets its own arguments."""
+    import json
+    import os
+    import signal
+    import time
+
+    code = ("import json, subprocess, time\nfrom wire.worker import start_python\n"
+            "a = start_python(['-c', 'import time; time.sleep(60)'])\n"
+            "b = start_python(['-m', 'timeit', '-n', '1', 'import time; time.sleep(60)'],"
+            " stdout=subprocess.DEVNULL)\n"
+            "print(json.dumps([a.pid, b.pid]), flush=True)\ntime.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        kids = json.loads(parent.stdout.readline())
+        time.sleep(0.5)  # several polls of a live parent
+        assert all(running(k) for k in kids)
+        with open(f"/proc/{kids[1]}/cmdline") as fh:
+            assert "timeit" in fh.read()
+    finally:
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+    t0 = time.monotonic()
+    while any(running(k) for k in kids) and time.monotonic() - t0 < 10.0:
+        time.sleep(0.05)
+    assert not any(running(k) for k in kids), f"still running {time.monotonic() - t0:.1f} s after the kill"
+
+
+def test_start_python_takes_only_a_module_or_code():
+    from wire.worker import start_python
+
+    with pytest.raises(ValueError, match="-m"):
+        start_python(["script.py"])

@@ -1,7 +1,10 @@
 """The life cycle of background workers: a service thread, shared by the RT tier (command server,
 telemetry publisher) and the HMI (heartbeat), so they all start, signal and join their threads alike;
-and an `itbot` child process (`start_itbot`: the FPGA-sim process the `fpga` plant spawns, the daemon
-`hmi.launch` starts), so every child runs the same installation and watches the same parent.
+and child processes, each tied to the life of the process that started it: an `itbot` child
+(`start_itbot`: the FPGA-sim process the `fpga` plant spawns, the daemon `hmi.launch` and the
+benchmarks start) watches its parent through `--parent-pid`, any other Python child (`start_python`:
+the benchmarks' bridges, attackers, load and reference loops) through `watch_parent`, so that
+killing a parent outright (SIGKILL, no clean-up) leaves nothing running behind it.
 
 Standard library only: `hmi` may import it without pulling in numba, numpy or zmq.
 """
@@ -11,11 +14,16 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
+
+PARENT_POLL_S = 0.1  # s between two looks at the parent: how late an orphaned child notices
+
 
 
 def start_itbot(command: str, args: Sequence[str] = (), *, python: str = sys.executable,
@@ -28,6 +36,40 @@ def start_itbot(command: str, args: Sequence[str] = (), *, python: str = sys.exe
     `popen`: further subprocess.Popen arguments (output, session)."""
     argv = [python, "-m", "itbot", command, "--parent-pid", str(os.getpid()), *args]
     return subprocess.Popen(argv, stdin=subprocess.DEVNULL, **popen)
+
+
+def start_python(args: Sequence[str], *, python: str = sys.executable, **popen: Any) -> subprocess.Popen:
+    """Start `python -m MODULE ...` or `python -c CODE ...` (`args`) as a child process that stops
+    itself (SIGTERM to itself, `watch_parent`) once this process is gone, even when killed without a
+    clean-up. The child is the process that runs the module or code (its pid is the one to measure),
+    with this interpreter and no stdin unless `popen` says otherwise."""
+    if len(args) < 2 or args[0] not in ("-m", "-c"):
+        raise ValueError(f"start_python takes ['-m', MODULE, ...] or ['-c', CODE, ...], got {list(args)!r}")
+    flag, what, *rest = args
+    watch = f"import wire.worker\nwire.worker.watch_parent({os.getpid()})\n"
+    run = what if flag == "-c" else (f"import runpy\nrunpy.run_module({what!r}, run_name='__main__', "
+                                     "alter_sys=True)")
+    popen.setdefault("stdin", subprocess.DEVNULL)
+    return subprocess.Popen([python, "-c", watch + run, *rest], **popen)
+
+
+def watch_parent(parent_pid: int, on_gone: Callable[[], None] | None = None,
+                 until: Callable[[], bool] = lambda: False) -> threading.Thread:
+    """Call `on_gone` (default: SIGTERM to this process) once `parent_pid` is no longer this
+    process's parent: it ended, however, and the process was re-parented (to init or a subreaper).
+    A daemon thread looks every PARENT_POLL_S (at once first: a parent may die before the child
+    starts watching) until the parent is gone or `until()` is true; returned started."""
+
+    def watch() -> None:
+        while not until():
+            if os.getppid() != parent_pid:
+                (on_gone or (lambda: os.kill(os.getpid(), signal.SIGTERM)))()
+                return
+            time.sleep(PARENT_POLL_S)
+
+    thread = threading.Thread(target=watch, name="itbot-parent-watch", daemon=True)
+    thread.start()
+    return thread
 
 
 _PR_SET_NAME = 15
