@@ -246,3 +246,37 @@ def test_the_telemetry_row_offsets_are_the_state_fields():
 
     assert [f.name for f in STATE_LAYOUT] == [f.key for f in STATE_FIELDS]
     assert STATE_OFFSETS == STATE_LAYOUT.offsets and STATE_WIDTH == STATE_LAYOUT.size
+
+
+def _layouts_in_the_source() -> set[tuple[str, str]]:
+    """(module, name) of every top-level `NAME = Layout(...)` in the packages' sources."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    found = set()
+    for package in ("wire", "model", "rt_core", "fpga_sim", "drivers", "rtd", "hmi", "itbot"):
+        for path in (root / package).rglob("*.py"):
+            for node in ast.parse(path.read_text()).body:
+                if (isinstance(node, ast.Assign) and isinstance(node.value, ast.Call)
+                        and getattr(node.value.func, "id", "") == "Layout"):
+                    module = ".".join(path.relative_to(root).with_suffix("").parts)
+                    found |= {(module, t.id) for t in node.targets if isinstance(t, ast.Name)}
+    return found
+
+
+def test_every_declared_layout_is_checked_here_and_listed_by_itbot_params(capsys):
+    import json
+
+    from itbot.cli import main
+
+    declared = _layouts_in_the_source()
+    assert declared == {(d[0], d[1]) for d in DECLARED}
+    assert main(["params", "--layouts", "--json"]) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert {(e["module"], e["name"]) for e in listed} == declared
+    arm = next(e for e in listed if e["name"] == "ARM_MODEL")
+    assert arm["size"] == 9 and arm["fields"][0] == {"name": "l", "offset": 0, "width": 2, "unit": "m",
+                                                      "doc": "link lengths l1, l2"}
+    assert main(["params", "--layouts"]) == 0
+    text = capsys.readouterr().out
+    assert "model.arm.ARM_MODEL: arm model P, 9 slots" in text and "      7-8  jr" in text

@@ -1,11 +1,19 @@
-"""`itbot params [--config FILE] [--json] [--profiles] [--identify RUN.mcap]`: every physical parameter
-with unit and source; `--profiles` lists the CAN drive profiles (drivers.can.profiles) with their
-units, limits and quirks; `--identify` fits the patient-effort estimate's gravity corrections to a
-recording of an unloaded pass (docs/THERAPY.md)."""
+"""`itbot params [--config FILE] [--json] [--profiles] [--layouts] [--identify RUN.mcap]`: every
+physical parameter with unit and source; `--profiles` lists the CAN drive profiles
+(drivers.can.profiles) with their units, limits and quirks; `--layouts` every flat vector the
+compiled kernels exchange, slot by slot (`wire.layout` declarations); `--identify` fits the
+patient-effort estimate's gravity corrections to a recording of an unloaded pass (docs/THERAPY.md)."""
 
 from __future__ import annotations
 
 import argparse
+from typing import Any
+
+# The modules that declare flat layouts (docs/ARCHITECTURE.md "Flat layouts"), lower tiers first:
+# a layout another of them imports is listed under the module that declares it.
+LAYOUT_MODULES = ("wire.state", "model.arm", "model.actuation", "model.interaction", "rt_core.plant",
+                  "rt_core.trajectory", "rt_core.state", "rt_core.safety", "rt_core.dfk", "rt_core.control",
+                  "rt_core.effort", "rt_core.therapy", "fpga_sim.drive", "drivers.virtual", "itbot.sim")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -19,6 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "table")
     p.add_argument("--profiles", action="store_true",
                    help="list the CAN drive profiles: units, torque limits, quirks, brake objects")
+    p.add_argument("--layouts", action="store_true",
+                   help="list the flat vectors the compiled kernels exchange: slot, width, unit, meaning")
     p.set_defaults(handler=run)
 
 
@@ -35,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
 
         print("\n".join(get_profile(name).describe() for name in available_profiles()))
         return 0
+    if args.layouts:
+        return _print_layouts(args.json)
     try:
         params = load_params(args.config)
     except ParamError as exc:
@@ -68,6 +80,37 @@ def settings_rows() -> list:
 
     return (describe_fields("interaction", InteractionConfig()) + describe_fields("effort", EffortConfig())
             + describe_fields("therapy", TherapyConfig()))
+
+
+def declared_layouts() -> list[tuple[str, str, Any]]:
+    """(module, name, layout) of every module-level `wire.layout.Layout` of LAYOUT_MODULES."""
+    import importlib
+
+    from wire.layout import Layout
+
+    found, seen = [], set()
+    for module in LAYOUT_MODULES:
+        for name, value in vars(importlib.import_module(module)).items():
+            if isinstance(value, Layout) and id(value) not in seen:
+                seen.add(id(value))
+                found.append((module, name, value))
+    return found
+
+
+def _print_layouts(as_json: bool) -> int:
+    import json
+
+    layouts = declared_layouts()
+    if as_json:
+        print(json.dumps([{"module": m, "name": n, "title": lay.title, "size": lay.size,
+                           "fields": lay.describe()} for m, n, lay in layouts]))
+        return 0
+    for module, name, lay in layouts:
+        print(f"{module}.{name}: {lay.title}, {lay.size} slots")
+        for f in lay.describe():
+            slots = str(f["offset"]) if f["width"] == 1 else f"{f['offset']}-{f['offset'] + f['width'] - 1}"
+            print(f"  {slots:>9}  {f['name']:<14} {f['unit']:<12} {f['doc']}")
+    return 0
 
 
 def markdown(rows: list) -> str:
