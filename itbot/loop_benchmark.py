@@ -48,7 +48,7 @@ import numpy as np
 import zmq
 
 from wire.protocol import SeqTracker
-from wire.worker import start_itbot, start_python
+from wire.worker import start_itbot, start_program, start_python
 
 PERIOD_S = 1e-3
 Q0 = (0.3324, 1.1040)  # rad: the default reach's start point (IK of (0.15, 0.25) m), so the task starts there
@@ -173,8 +173,7 @@ def start_reference(histfile: Path, duration_s: float, priority: int | None,
         return None, [], f"cyclictest not on PATH ({REFERENCE_HINT})"
     argv = cyclictest_argv(exe, duration_s, histfile, priority, cpu)
     try:
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True)
+        proc = start_program(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     except OSError as exc:
         return None, argv, f"cyclictest did not start: {exc}"
     return proc, argv, None

@@ -82,20 +82,23 @@ def test_worker_imports_only_the_standard_library():
     assert out.stdout.strip() == "[]"
 
 
-def test_python_children_end_when_their_parent_is_killed_outright():
-    """A parent starts a `-c` child and a `-m` child (each would run a minute) with start_python and
-    is SIGKILLed (no clean-up runs): both children notice within a few polls and end. While the
-    parent lives they keep running, and the `-m` child gets its own arguments."""
+def test_children_end_when_their_parent_is_killed_outright():
+    """A parent starts a `-c` child and a `-m` child with start_python, and `sleep` with
+    start_program (where setpriv is installed; each would run a minute), and is SIGKILLed (no
+    clean-up runs): every child ends within a few polls. While the parent lives they keep running,
+    and the `-m` child gets its own arguments."""
     import json
     import os
+    import shutil
     import signal
     import time
 
-    code = ("import json, subprocess, time\nfrom wire.worker import start_python\n"
+    external = "c = start_program(['sleep', '60'])\n" if shutil.which("setpriv") else "c = a\n"
+    code = ("import json, subprocess, time\nfrom wire.worker import start_program, start_python\n"
             "a = start_python(['-c', 'import time; time.sleep(60)'])\n"
             "b = start_python(['-m', 'timeit', '-n', '1', 'import time; time.sleep(60)'],"
-            " stdout=subprocess.DEVNULL)\n"
-            "print(json.dumps([a.pid, b.pid]), flush=True)\ntime.sleep(60)\n")
+            " stdout=subprocess.DEVNULL)\n" + external +
+            "print(json.dumps([a.pid, b.pid, c.pid]), flush=True)\ntime.sleep(60)\n")
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:
         kids = json.loads(parent.stdout.readline())

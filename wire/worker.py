@@ -3,8 +3,9 @@ telemetry publisher) and the HMI (heartbeat), so they all start, signal and join
 and child processes, each tied to the life of the process that started it: an `itbot` child
 (`start_itbot`: the FPGA-sim process the `fpga` plant spawns, the daemon `hmi.launch` and the
 benchmarks start) watches its parent through `--parent-pid`, any other Python child (`start_python`:
-the benchmarks' bridges, attackers, load and reference loops) through `watch_parent`, so that
-killing a parent outright (SIGKILL, no clean-up) leaves nothing running behind it.
+the benchmarks' bridges, attackers, load and reference loops) through `watch_parent`, an external
+program (`start_program`: cyclictest) through the kernel's parent-death signal, so that killing a
+parent outright (SIGKILL, no clean-up) leaves nothing running behind it.
 
 Standard library only: `hmi` may import it without pulling in numba, numpy or zmq.
 """
@@ -14,6 +15,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -51,6 +53,18 @@ def start_python(args: Sequence[str], *, python: str = sys.executable, **popen: 
                                      "alter_sys=True)")
     popen.setdefault("stdin", subprocess.DEVNULL)
     return subprocess.Popen([python, "-c", watch + run, *rest], **popen)
+
+
+def start_program(argv: Sequence[str], **popen: Any) -> subprocess.Popen:
+    """Start an external program (not Python: it cannot watch its parent) under util-linux's
+    `setpriv --pdeathsig TERM` where that is on PATH: setpriv asks the kernel for SIGTERM when the
+    thread that started the child ends, then becomes the program (same pid). Call it from a thread
+    that lives as long as this process (the main thread). Without setpriv the program starts
+    untied: only a program that ends on its own (a bounded run) should be started so."""
+    setpriv = shutil.which("setpriv")
+    prefix = [setpriv, "--pdeathsig", "TERM"] if setpriv else []
+    popen.setdefault("stdin", subprocess.DEVNULL)
+    return subprocess.Popen([*prefix, *argv], **popen)
 
 
 def watch_parent(parent_pid: int, on_gone: Callable[[], None] | None = None,
