@@ -48,7 +48,7 @@ import numpy as np
 import zmq
 
 from wire.protocol import SeqTracker
-from wire.worker import start_itbot
+from wire.worker import start_itbot, start_program, start_python
 
 PERIOD_S = 1e-3
 Q0 = (0.3324, 1.1040)  # rad: the default reach's start point (IK of (0.15, 0.25) m), so the task starts there
@@ -173,8 +173,7 @@ def start_reference(histfile: Path, duration_s: float, priority: int | None,
         return None, [], f"cyclictest not on PATH ({REFERENCE_HINT})"
     argv = cyclictest_argv(exe, duration_s, histfile, priority, cpu)
     try:
-        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True)
+        proc = start_program(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     except OSError as exc:
         return None, argv, f"cyclictest did not start: {exc}"
     return proc, argv, None
@@ -362,9 +361,9 @@ def run_loop_benchmark(duration_s: float = 60.0, *, rtt_requests: int = 1000, es
             say("      starting the daemon (a first run compiles its kernels) ...")
             c.wait(_ready, ready_timeout_s)
             n = int(round(duration_s / PERIOD_S))
-            naive = subprocess.Popen([python, "-c", "import json; from rt_core.pacer import run_naive_loop; "
-                                      f"print(json.dumps(run_naive_loop({PERIOD_S}, {n})))"],
-                                     stdout=subprocess.PIPE, text=True)
+            naive = start_python(["-c", "import json; from rt_core.pacer import run_naive_loop; "
+                                  f"print(json.dumps(run_naive_loop({PERIOD_S}, {n})))"],
+                                 python=python, stdout=subprocess.PIPE, text=True)
             ref_proc, ref_argv, ref_note = start_reference(histfile, duration_s, priority, reference_cpu(cpu))
             t_start = time.monotonic()
 
