@@ -62,7 +62,8 @@ CONSTANTS = Layout("controller constants K", (
     Field("measurement", 1, "-", "index into MEASUREMENTS: 0.0 = the count's bin centre, 1.0 = hall edges"),
     Field("smooth", 1, "-", "exp(-w T) of the feedback smoothing low-pass (0.0 = off, see below)"),
     Field("smooth_rest", 1, "-", "the same while the joint's reference rests (rest_smoothing)"),
-    Field("force", 1, "-", "1.0: cancel the measured handle force, tau -= J(q)^T f (force_comp)"),
+    Field("force", 1, "-", "1.0: the measured handle force is a known input (force_comp): cancelled, "
+          "tau -= J(q)^T f, except in free-drive"),
     Field("res", 2, "rad", "joint angle per hall count, the width of a count's bin"),
 ))
 K_AD = dfk.K_AD
@@ -380,6 +381,15 @@ def _smooth_k(S: np.ndarray, j: int, x: float, pole: float) -> float:
 
 
 @njit
+def hand_torque_k(K: np.ndarray, z: np.ndarray, q1: float, q2: float) -> tuple[float, float]:
+    """The joint torques J(q)^T f (N m) of the handle force sensor's reading f in the measurement
+    record z: the human's push, a known input wherever `force_comp` is on (cancelled by the law in
+    the torque modes; an intended input fed into the model in free-drive, rt_core.cycle)."""
+    j11, j12, j21, j22 = jacobian_k(K[K_MODEL:K_MODEL + P_SIZE], q1, q2)
+    return j11 * z[Z_FX] + j21 * z[Z_FY], j12 * z[Z_FX] + j22 * z[Z_FY]
+
+
+@njit
 def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.ndarray, ref: np.ndarray,
                  torque_on: bool, out: np.ndarray) -> None:
     """One RT cycle: DFK correction with q_meas, FBC law, saturated torque, DFK prediction.
@@ -427,9 +437,9 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     b1 += friction_ff_k(K, 0, ref[1])
     b2 += friction_ff_k(K, 1, ref[4])
     if K[K_FORCE] > 0.5:  # the human's measured push is a known input: cancel it, J^T f
-        j11, j12, j21, j22 = jacobian_k(P, q1, q2)
-        b1 -= j11 * q_meas[Z_FX] + j21 * q_meas[Z_FY]
-        b2 -= j12 * q_meas[Z_FX] + j22 * q_meas[Z_FY]
+        h1, h2 = hand_torque_k(K, q_meas, q1, q2)
+        b1 -= h1
+        b2 -= h2
     raw1 = m11 * vt1 + m12 * vt2 + b1
     raw2 = m12 * vt1 + m22 * vt2 + b2
     tau1, sat1 = _limit(raw1, K[K_TAUMAX] if torque_on else 0.0)

@@ -27,6 +27,7 @@ from model.arm import P_SIZE, fk_k, jacobian_k, mass_k, solve_mass_k
 from model.jit import njit
 from model.params import ItbotParams
 from rt_core.control import (
+    K_FORCE,
     K_KD,
     K_KIND,
     K_KP,
@@ -43,6 +44,7 @@ from rt_core.control import (
     Z_SIZE,
     ControllerConfig,
     control_step,
+    hand_torque_k,
     new_controller_state,
     pack_controller,
 )
@@ -312,9 +314,12 @@ def _free_drive_reference(D: np.ndarray, L: np.ndarray, K: np.ndarray, S: np.nda
     friction feed-forward at the arm's speed); its acceleration asks for viscous damping
     (-free_drive_damping dq) plus, through M^-1, the torques of a strong damper on the speed above
     free_drive_speed and of the virtual walls of the joint ranges and the workspace box
-    (spring-dampers, through J^T for the box), and cancels the
-    law's compensation of the estimated disturbance (fbc_dfk): the hand's force is that disturbance,
-    and the arm must yield to it, not reject it. Torque = M a + C dq + G + friction(dq)."""
+    (spring-dampers, through J^T for the box), and cancels the law's compensation of the estimated
+    disturbance (fbc_dfk). Torque = M a + C dq + G + friction(dq). The hand must be yielded to, not
+    rejected: unmeasured (no force_comp), it is that disturbance; measured (force_comp), it is an
+    intended, known input: its acceleration M^-1 J^T f joins the reference, which undoes the law's
+    cancellation of the push in the torque while the filter's input holds it, so the estimate stays
+    right under a pushing hand (docs/CONTROL.md "Smooth hold")."""
     P = K[K_MODEL:K_MODEL + P_SIZE]
     q1, dq1, q2, dq2 = S[S_X], S[S_X + 1], S[S_X + 2], S[S_X + 3]
     comp = K[K_KIND] > 0.5
@@ -331,6 +336,10 @@ def _free_drive_reference(D: np.ndarray, L: np.ndarray, K: np.ndarray, S: np.nda
     fy = _wall(y, j21 * dq1 + j22 * dq2, L[L_WS + 2], L[L_WS + 3], L[L_FD_WALL_K], L[L_FD_WALL_B])
     t1 += j11 * fx + j21 * fy
     t2 += j12 * fx + j22 * fy
+    if K[K_FORCE] > 0.5:
+        h1, h2 = hand_torque_k(K, D[D_Z:D_Z + Z_SIZE], q1, q2)
+        t1 += h1
+        t2 += h2
     m11, m12, m22 = mass_k(P, q2)
     w1, w2 = solve_mass_k(m11, m12, m22, t1, t2)
     _set_ref(D, q1, dq1, a1 + w1, q2, dq2, a2 + w2)

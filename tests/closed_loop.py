@@ -24,11 +24,12 @@ class Loop:
     """RtBuffers + VirtualPlant exchanging once per cycle, as the daemon's loop does (without pacing)."""
 
     def __init__(self, mounting, interaction, safety=None, resistance_scale=1.0, q0=START, plant=None,
-                 params=None):
+                 params=None, controller=None):
         """`resistance_scale`: the plant's motor resistances relative to the nominal ones the controller
         and the checks use (a hot winding: copper gains 0.4 %/K). `q0` None: the plant's default (the
         rest pose). `plant`: another plant (not yet opened) in place of the VirtualPlant, with the
-        machine parameters `params` (default: the mounting's)."""
+        machine parameters `params` (default: the mounting's). `controller`: a ControllerConfig in
+        place of the default (`tuned`)."""
         self.params = params or MOUNTINGS[mounting]
         p = self.params
         if plant is None:
@@ -38,7 +39,7 @@ class Loop:
             plant = VirtualPlant(params=plant_params, q0=q0, interaction=interaction)
         self.plant = plant
         self.plant.open()
-        self.b = C.RtBuffers(self.params, ControllerConfig(), safety or SafetyConfig())
+        self.b = C.RtBuffers(self.params, controller or ControllerConfig(), safety or SafetyConfig())
         self.t = 0.0
         self.rows = []
 

@@ -287,6 +287,38 @@ def test_free_drive_holds_gravity_yields_to_a_hand_and_keeps_the_limits():
     assert loop.mode == MODE_ENABLED
 
 
+def test_free_drive_yields_to_a_measured_hand_under_the_hall_edge_estimator():
+    """Teaching under `smooth-hold` (hall edges, the handle force sensor as a known input): in
+    free-drive the measured push is the intended input, fed into the model, not cancelled (it was:
+    the arm moved about 1 mm under 5 N and SENSOR_STUCK latched). A 5 N push for 1 s moves the handle,
+    nothing trips, and the edge-timed estimate stays within 1 mrad of the true angle while pushed
+    (and within 1.5 mrad in the 1.5 s after the hand lets go, where the arm comes to rest and the
+    edges stop: docs/CONTROL.md section 9)."""
+    from model.arm import forward_kinematics
+    from rt_core.control import preset
+    from rt_core.telemetry import T_QHAT1
+    from wire.state import MODE_FREE_DRIVE
+
+    loop = Loop("vertical", "none", q0=None, controller=preset("smooth-hold"))
+    free_drive(loop)
+    loop.step(500)
+    x0 = forward_kinematics(true_q(loop, -1)[0])
+    first = len(loop.rows)
+    loop.plant.inject_hand_force([5.0, 0.0])
+    loop.step(1000)
+    moved = np.hypot(*(forward_kinematics(true_q(loop, -1)[0]) - x0))
+    loop.plant.inject_hand_force(None)
+    loop.step(1500)
+    rows = np.array(loop.rows[first:])
+    error = np.abs(rows[:, T_QHAT1:T_QHAT1 + 2] - rows[:, T_QTRUE1:T_QTRUE1 + 2]).max(axis=1)
+    print(f"\n[free-drive, smooth-hold] 5 N for 1 s moved the handle {moved * 1e3:.0f} mm; estimate vs true "
+          f"angle: pushed max {error[:1000].max() * 1e3:.2f} mrad, after letting go max "
+          f"{error[1000:].max() * 1e3:.2f} mrad")
+    assert loop.mode == MODE_FREE_DRIVE and loop.b.D[ST.D_FAULT] == 0.0
+    assert moved > 0.05
+    assert error[:1000].max() < 1e-3 and error[1000:].max() < 1.5e-3
+
+
 def teach(loop, seconds=3.0, peak=5.0):
     """Guide the arm in free-drive with a smooth push out and back (a 5 N peak); returns the
     recording's times, measured angles (what `itbot hmi teach` records) and true angles."""
