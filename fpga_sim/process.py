@@ -60,7 +60,7 @@ from fpga_sim.drive import (
 from fpga_sim.kernel import ideal_braked_period, seed_noise, step_period
 from model.arm import fk_sc_k, jacobian_sc_k, pack_model, rest_pose
 from model.interaction import INTERACTION_PRESETS, interaction_force_k, interaction_preset, pack_interaction
-from model.jit import njit
+from model.jit import njit_inline
 from model.params import DEFAULT_PARAMS, ItbotParams
 from wire.protocol import DEFAULT_FPGA_ENDPOINT
 
@@ -70,7 +70,7 @@ INTERACTIONS = tuple(INTERACTION_PRESETS)  # patient hand models (model.interact
 FIDELITIES = ("full", "ideal")  # the full actuator emulation, or joint torque applied to the rigid body
 
 
-@njit
+@njit_inline
 def emulation_period_k(ideal: bool, D: np.ndarray, P: np.ndarray, X: np.ndarray, I: np.ndarray,  # noqa: E741
                        patient: bool, hand_force: np.ndarray, command: np.ndarray, tau_dist: np.ndarray,
                        f_ext: np.ndarray, meas: np.ndarray) -> None:

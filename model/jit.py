@@ -105,6 +105,15 @@ def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
     return numba.njit(cache=True, nogil=True, _nrt=False)(fn)
 
 
+def njit_inline(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """`njit`, and inlined into every compiled caller (Numba's `inline="always"`, at its IR level).
+
+    For the pieces of the simulated period that take many arrays: a compiled call passes each array
+    as its seven words (pointer, sizes, strides...) whether the callee reads them or not, and LLVM
+    does not inline such large functions itself. Called from Python it is an ordinary kernel."""
+    return numba.njit(cache=True, nogil=True, _nrt=False, inline="always")(fn)
+
+
 @contextmanager
 def compile_notice(what: str, quiet: bool = False) -> Iterator[None]:
     """Print what is being prepared and how long it took; the first run compiles (about a minute),

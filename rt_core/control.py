@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from model.actuation import A_SIZE, A_TAUMAX1, pack_actuation, torque_to_current_k
-from model.arm import P_SIZE, bias_k, jacobian_k, mass_k, pack_model, solve_mass_k
+from model.arm import P_SIZE, bias_sc_k, jacobian_sc_k, mass_sc_k, pack_model, solve_mass_k
 from model.jit import njit
 from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core import dfk
@@ -116,6 +116,8 @@ OUTPUTS = Layout("controller outputs out", (
     Field("sat", 2, "-", "1.0 when the joint's torque was limited (or was not finite and was zeroed), "
           "else 0.0"),
     Field("tau_raw", 2, "N*m", "torque the law asked for, before saturation"),
+    Field("trig", 4, "-", "sin, cos of qhat joint 1, then of joint 2: computed once per cycle, for the "
+          "patient-effort estimate (rt_core.effort) on the same angles"),
 ))
 O_TAU = OUTPUTS.offset("tau")
 O_IREF = OUTPUTS.offset("iref")
@@ -126,6 +128,7 @@ O_VT = OUTPUTS.offset("vt")
 O_INNOV = OUTPUTS.offset("innov")
 O_SAT = OUTPUTS.offset("sat")
 O_TAU_RAW = OUTPUTS.offset("tau_raw")
+O_TRIG = OUTPUTS.offset("trig")
 O_SIZE = OUTPUTS.size
 
 # q_meas: the measurement record, two entries (joint 1, joint 2) each. "counts" reads Z_Q alone (so a
@@ -422,12 +425,13 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     vt2 = ref[5] + fb2
 
     P = K[K_MODEL:K_MODEL + P_SIZE]
-    m11, m12, m22 = mass_k(P, q2)
-    b1, b2 = bias_k(P, q1, q2, dq1, dq2)
+    sn1, cs1, sn2, cs2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)  # once for M, bias and J
+    m11, m12, m22 = mass_sc_k(P, cs2)
+    b1, b2 = bias_sc_k(P, sn1, cs1, sn2, cs2, dq1, dq2)
     b1 += friction_ff_k(K, 0, ref[1])
     b2 += friction_ff_k(K, 1, ref[4])
     if K[K_FORCE] > 0.5:  # the human's measured push is a known input: cancel it, J^T f
-        j11, j12, j21, j22 = jacobian_k(P, q1, q2)
+        j11, j12, j21, j22 = jacobian_sc_k(P, sn1, cs1, sn2, cs2)
         b1 -= j11 * q_meas[Z_FX] + j21 * q_meas[Z_FY]
         b2 -= j12 * q_meas[Z_FX] + j22 * q_meas[Z_FY]
     raw1 = m11 * vt1 + m12 * vt2 + b1
@@ -456,6 +460,12 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     out[O_SAT + 1] = sat2
     out[O_TAU_RAW] = raw1
     out[O_TAU_RAW + 1] = raw2
+    if q1 != qh1 or q2 != qh2:  # the law ran on measured angles (exact speeds): the estimate's own
+        sn1, cs1, sn2, cs2 = math.sin(qh1), math.cos(qh1), math.sin(qh2), math.cos(qh2)
+    out[O_TRIG] = sn1
+    out[O_TRIG + 1] = cs1
+    out[O_TRIG + 2] = sn2
+    out[O_TRIG + 3] = cs2
 
     time_update_k(K, S, 0, va1)
     time_update_k(K, S, 1, va2)

@@ -23,8 +23,8 @@ import math
 
 import numpy as np
 
-from model.arm import P_SIZE, fk_k, jacobian_k, mass_k, solve_mass_k
-from model.jit import njit
+from model.arm import P_SIZE, fk_k, fk_sc_k, jacobian_sc_k, mass_sc_k, solve_mass_k
+from model.jit import njit, njit_inline
 from model.params import ItbotParams
 from rt_core.control import (
     K_KD,
@@ -228,7 +228,7 @@ def _init_filter(S: np.ndarray, S0: np.ndarray, z1: float, z2: float) -> None:
     S[S_X + 2] = z2
 
 
-@njit
+@njit_inline
 def _sense(sens: np.ndarray, S: np.ndarray, S0: np.ndarray, D: np.ndarray, L: np.ndarray) -> bool:
     """Freshness counters, filter start, and the measurement z for the filter (D_Z). A stale or
     invalid sample feeds the filter its own prediction (zero innovation: prediction only).
@@ -325,18 +325,19 @@ def _free_drive_reference(D: np.ndarray, L: np.ndarray, K: np.ndarray, S: np.nda
                                                  L[L_FD_JOINT_B])
     t2 = _overspeed(dq2, L[L_FD_SPEED]) + _wall(q2, dq2, L[L_QRANGE + 2], L[L_QRANGE + 3], L[L_FD_JOINT_K],
                                                  L[L_FD_JOINT_B])
-    x, y = fk_k(P, q1, q2)
-    j11, j12, j21, j22 = jacobian_k(P, q1, q2)
+    s1, c1, s2, c2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)  # once for x, J and M
+    x, y = fk_sc_k(P, s1, c1, s2, c2)
+    j11, j12, j21, j22 = jacobian_sc_k(P, s1, c1, s2, c2)
     fx = _wall(x, j11 * dq1 + j12 * dq2, L[L_WS], L[L_WS + 1], L[L_FD_WALL_K], L[L_FD_WALL_B])
     fy = _wall(y, j21 * dq1 + j22 * dq2, L[L_WS + 2], L[L_WS + 3], L[L_FD_WALL_K], L[L_FD_WALL_B])
     t1 += j11 * fx + j21 * fy
     t2 += j12 * fx + j22 * fy
-    m11, m12, m22 = mass_k(P, q2)
+    m11, m12, m22 = mass_sc_k(P, c2)
     w1, w2 = solve_mass_k(m11, m12, m22, t1, t2)
     _set_ref(D, q1, dq1, a1 + w1, q2, dq2, a2 + w2)
 
 
-@njit
+@njit_inline
 def _reference(D: np.ndarray, L: np.ndarray, K: np.ndarray, S: np.ndarray, ref: np.ndarray,
                mode: int) -> None:
     """The reference sample of this cycle into D_REF, by mode."""
@@ -359,7 +360,7 @@ def _reference(D: np.ndarray, L: np.ndarray, K: np.ndarray, S: np.ndarray, ref: 
         _set_ref(D, S[S_X], 0.0, 0.0, S[S_X + 2], 0.0, 0.0)
 
 
-@njit
+@njit_inline
 def _latch(D: np.ndarray, L: np.ndarray, mode: int, seq: int) -> int:
     """Keep the first fault (code, joint, value, limit, seq), count later ones; returns the mode.
 
@@ -400,7 +401,7 @@ def _latch(D: np.ndarray, L: np.ndarray, mode: int, seq: int) -> int:
     return mode if mode == MODE_ESTOP else MODE_FAULT
 
 
-@njit
+@njit_inline
 def _progress(D: np.ndarray, ref: np.ndarray, L: np.ndarray, mode: int) -> int:
     """Advance a running task or smooth stop by one cycle; returns the mode for the next cycle."""
     if mode == MODE_RUNNING:
@@ -432,23 +433,26 @@ def _progress(D: np.ndarray, ref: np.ndarray, L: np.ndarray, mode: int) -> int:
     return mode
 
 
-@njit
-def _therapy(TH: np.ndarray, K: np.ndarray, S: np.ndarray, D: np.ndarray, mode: int) -> None:
+@njit_inline
+def _therapy(TH: np.ndarray, K: np.ndarray, S: np.ndarray, D: np.ndarray,
+             mode: int) -> tuple[float, float]:
     """The law reference D_LAW of this cycle: shaped by the therapy mode where the reference is a hold,
     a task or a stop (ENABLED, RUNNING, STOPPING); moving back to passive in a held fault's stop and
     a disable's tail; the reference itself, at full assistance, everywhere else (free-drive has its
-    own law, and with the torque off nothing is applied)."""
+    own law, and with the torque off nothing is applied). Returns the handle position of the
+    reference D_REF on the controller's model (m), for the telemetry row."""
     W = D[D_THERAPY:D_THERAPY + TW_SIZE]
+    P = K[K_MODEL:K_MODEL + P_SIZE]
     shaped = mode == MODE_ENABLED or mode == MODE_RUNNING or mode == MODE_STOPPING
     if shaped or holding_fault(D, mode) or disable_tail(D, mode):
-        therapy_law_k(TH, W, K[K_MODEL:K_MODEL + P_SIZE], S[S_X:S_X + 8], D[D_REF:D_REF + REF_SIZE],
-                      K[K_KIND] > 0.5, shaped, D[D_LAW:D_LAW + REF_SIZE])
-        return
+        return therapy_law_k(TH, W, P, S[S_X:S_X + 8], D[D_REF:D_REF + REF_SIZE], K[K_KIND] > 0.5, shaped,
+                             D[D_LAW:D_LAW + REF_SIZE])
     W[TW_ASSIST] = 1.0
     W[TW_RESIST] = 0.0
     W[TW_ERROR] = math.nan
     for i in range(REF_SIZE):
         D[D_LAW + i] = D[D_REF + i]
+    return fk_k(P, D[D_REF], D[D_REF + 3])
 
 
 @njit
@@ -490,7 +494,7 @@ def _brake_towards(sens: np.ndarray, D: np.ndarray, L: np.ndarray, moving: int, 
     return phase
 
 
-@njit
+@njit_inline
 def _brake_step(sens: np.ndarray, D: np.ndarray, L: np.ndarray, mode: int) -> None:
     """Advance the brake sequence after this cycle's transitions.
 
@@ -525,7 +529,9 @@ def _torque_onset(S: np.ndarray) -> None:
 @njit
 def _telemetry(sens: np.ndarray, K: np.ndarray, out: np.ndarray, D: np.ndarray, tau: np.ndarray,
                row: np.ndarray, t: float, mode: int, on: bool, late_ns: int, period_ns: int,
-               exec_ns: int) -> None:
+               exec_ns: int, xr: float, yr: float) -> None:
+    """The telemetry row of this cycle; (xr, yr): the handle position of the reference D_REF on the
+    controller's model K, as the therapy law computed it."""
     P = K[K_MODEL:K_MODEL + P_SIZE]
     current = sens[SENS_EFFORT_KIND] == EFFORT_CURRENT
     row[T_T] = t
@@ -546,7 +552,6 @@ def _telemetry(sens: np.ndarray, K: np.ndarray, out: np.ndarray, D: np.ndarray, 
     x, y = fk_k(P, sens[SENS_Q1], sens[SENS_Q1 + 1])
     row[T_X] = x
     row[T_X + 1] = y
-    xr, yr = fk_k(P, D[D_REF], D[D_REF + 3])
     row[T_XREF] = xr
     row[T_XREF + 1] = yr
     row[T_FAULT] = D[D_FAULT]
@@ -577,7 +582,7 @@ def rt_cycle(sens: np.ndarray, K: np.ndarray, S: np.ndarray, S0: np.ndarray, out
     valid = _sense(sens, S, S0, D, L)
     _ramp_gains(K, D)
     _reference(D, L, K, S, ref, mode)
-    _therapy(TH, K, S, D, mode)
+    xr, yr = _therapy(TH, K, S, D, mode)
     control_step(K, S, D[D_Z:D_Z + Z_SIZE], D[D_DQM:D_DQM + 2], D[D_LAW:D_LAW + REF_SIZE], torque_on, out)
     effort_step_k(E, S, out, D[D_EFFORT:D_EFFORT + W_SIZE], row[T_TAUP1:T_TAUP1 + EF_SIZE],
                   D[D_EST_INIT] != 0.0)
@@ -589,6 +594,8 @@ def rt_cycle(sens: np.ndarray, K: np.ndarray, S: np.ndarray, S0: np.ndarray, out
     if cmd != 0:
         fence()
         ack, mode = take_command(cmd, K, S0, out, staged, staged_serial, D, L, K_staged, S0_staged, mode, seq)
+        # a command may have changed the model in K (set_controller): the row's reference position on it
+        xr, yr = fk_k(K[K_MODEL:K_MODEL + P_SIZE], D[D_REF], D[D_REF + 3])
         if ack != 0 and cmd == CMD_START:
             D[D_TH_REQ_SET] = 0.0  # a request rides on one start only
         if ack != 0:
@@ -612,7 +619,7 @@ def rt_cycle(sens: np.ndarray, K: np.ndarray, S: np.ndarray, S0: np.ndarray, out
     tau[1] = out[O_TAU + 1] if on else 0.0
     phase = D[D_BRAKE_PHASE]  # the release goes out with the torque, never before it
     tau[ACT_BRAKE] = 1.0 if on and (phase == BRAKE_RELEASING or phase == BRAKE_RELEASED_PHASE) else 0.0
-    _telemetry(sens, K, out, D, tau, row, t, mode, on, late_ns, period_ns, exec_ns)
+    _telemetry(sens, K, out, D, tau, row, t, mode, on, late_ns, period_ns, exec_ns, xr, yr)
     ring_write_k(ring, ring_seq, seq, row)
     D[D_MODE] = mode
     D[D_T] = t

@@ -35,9 +35,9 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from model.arm import P_G1, P_G2, P_SIZE, bias_sc_k, jacobian_sc_k, mass_sc_k, pack_model
-from model.jit import njit
+from model.jit import njit, njit_inline
 from model.params import DEFAULT_PARAMS, ItbotParams, param_field
-from rt_core.control import O_DHAT, O_DQHAT, O_QHAT, O_TAU, O_VT, control_step
+from rt_core.control import O_DHAT, O_DQHAT, O_TAU, O_TRIG, O_VT, control_step
 from rt_core.dfk import S_P
 from wire.layout import Field, Layout
 
@@ -183,18 +183,18 @@ def _smooth(E: np.ndarray, W: np.ndarray, j: int, x: float, seeded: bool) -> flo
     return W[W_SMOOTH + j]
 
 
-@njit
+@njit_inline
 def effort_step_k(E: np.ndarray, S: np.ndarray, out: np.ndarray, W: np.ndarray, eff: np.ndarray,
                   ready: bool) -> None:
     """One cycle of the estimate from the control step's `out` (O_* layout) and the filter state S
     after that step; writes eff (EF_* layout), updates W. Not `ready` (the filter has not started)
     or a non-finite input: NaN, and the smoother is unseeded so a restarted filter starts afresh."""
     P = E[E_MODEL:E_MODEL + P_SIZE]
-    q1, q2 = out[O_QHAT], out[O_QHAT + 1]
     dq1, dq2 = out[O_DQHAT], out[O_DQHAT + 1]
     a1 = out[O_VT] + out[O_DHAT]
     a2 = out[O_VT + 1] + out[O_DHAT + 1]
-    s1, c1, s2, c2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)  # once for M, bias and J
+    # sin/cos of the posterior angles qhat, as the control step computed them for its own model
+    s1, c1, s2, c2 = out[O_TRIG], out[O_TRIG + 1], out[O_TRIG + 2], out[O_TRIG + 3]
     m11, m12, m22 = mass_sc_k(P, c2)
     b1, b2 = bias_sc_k(P, s1, c1, s2, c2, dq1, dq2)
     raw1 = m11 * a1 + m12 * a2 + b1 + _friction(E, 0, dq1) - out[O_TAU]

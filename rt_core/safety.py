@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from model.jit import njit
+from model.jit import njit, njit_inline
 from model.params import ItbotParams, bounded_field, check_field
 from rt_core.control import O_DHAT, O_DQHAT, O_INNOV, O_QHAT, O_SAT, O_TAU_RAW
 from rt_core.plant import (
@@ -519,7 +519,7 @@ def _stuck_travel(sens: np.ndarray, D: np.ndarray, L: np.ndarray, valid: bool, t
             D[D_STILL_Q + j] = z
 
 
-@njit
+@njit_inline
 def _emf_mismatch(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, valid: bool,
                   torque_on: bool) -> None:
     """Accumulate how far the motor's back-EMF says the joint moved beyond what the estimate says.
@@ -610,7 +610,7 @@ def _watchdog(D: np.ndarray, L: np.ndarray, torque_on: bool, period_ns: int) -> 
         _trip(D, F_WATCHDOG, 0, period_ns * 1e-9, L[L_WATCHDOG_NS] * 1e-9)
 
 
-@njit
+@njit_inline
 def run_checks(sens: np.ndarray, D: np.ndarray, L: np.ndarray, out: np.ndarray, valid: bool, torque_on: bool,
             t: float, late_ns: int, period_ns: int) -> None:
     """Every safety check of this cycle, root causes first (see rt_core.safety)."""

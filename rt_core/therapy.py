@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from model.arm import fk_sc_k, jacobian_sc_k, mass_sc_k, solve_mass_k
-from model.jit import njit
+from model.jit import njit, njit_inline
 from model.params import ItbotParams, bounded_field, check_bounded
 from wire.layout import Field, Layout
 
@@ -219,13 +219,14 @@ def _towards(x: float, target: float, step: float) -> float:
     return max(x - step, target)
 
 
-@njit
+@njit_inline
 def therapy_law_k(TH: np.ndarray, W: np.ndarray, P: np.ndarray, S_x: np.ndarray, ref: np.ndarray,
-                  compensated: bool, adapt: bool, law: np.ndarray) -> None:
+                  compensated: bool, adapt: bool, law: np.ndarray) -> tuple[float, float]:
     """One cycle: update a and r, write the law reference `law` (6) from the task reference `ref` (6)
     and the filter's prior state S_x (th1, dth1, th2, dth2, d1, dd1, d2, dd2). `adapt` False (a held
     fault's stop) moves towards passive whatever the mode. `compensated`: the law rejects d_hat
-    (fbc_dfk). P: the controller's model."""
+    (fbc_dfk). P: the controller's model. Returns the handle position of `ref` on P (m), which the
+    law needs for its error and the cycle's telemetry row reports (computed once)."""
     q1, dq1, q2, dq2 = S_x[0], S_x[1], S_x[2], S_x[3]
     # sin/cos of the reference and of the state once, for the positions and the Jacobians
     rs1, rc1, rs2, rc2 = math.sin(ref[0]), math.cos(ref[0]), math.sin(ref[3]), math.cos(ref[3])
@@ -254,7 +255,7 @@ def therapy_law_k(TH: np.ndarray, W: np.ndarray, P: np.ndarray, S_x: np.ndarray,
     if a == 1.0 and r == 0.0:
         for i in range(6):
             law[i] = ref[i]
-        return
+        return xr, yr
     law[0] = q1 + a * (ref[0] - q1)
     law[1] = dq1 + a * (ref[1] - dq1)
     law[3] = q2 + a * (ref[3] - q2)
@@ -274,3 +275,4 @@ def therapy_law_k(TH: np.ndarray, W: np.ndarray, P: np.ndarray, S_x: np.ndarray,
         w1, w2 = solve_mass_k(m11, m12, m22, j11 * fx + j21 * fy, j12 * fx + j22 * fy)
         law[2] += w1
         law[5] += w2
+    return xr, yr

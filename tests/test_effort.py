@@ -8,6 +8,7 @@ as a clinic would before attaching the patient (docs/THERAPY.md).
 """
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -101,6 +102,7 @@ def test_not_ready_reports_nan_and_restarts_the_smoother():
     E, W, eff = effort.pack_effort(), effort.new_effort_state(), np.zeros(effort.EF_SIZE)
     out = np.zeros(control.O_SIZE)
     out[control.O_QHAT:control.O_QHAT + 2] = (0.3, 1.2)
+    out[control.O_TRIG:control.O_TRIG + 4] = (math.sin(0.3), math.cos(0.3), math.sin(1.2), math.cos(1.2))
     S = control.new_controller_state(control.ControllerConfig(), (0.3, 1.2))
     effort.effort_step_k(E, S, out, W, eff, True)
     assert W[effort.W_SEEDED] == 1.0
