@@ -37,7 +37,7 @@ from fpga_sim.drive import (
 )
 from fpga_sim.process import FIDELITIES, INTERACTIONS, MAX_CURRENT_REQUEST, Emulation, emulation_period_k
 from model.actuation import hall_angle_k, pack_actuation, torque_to_current_k
-from model.jit import njit
+from model.jit import njit_inline
 from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core.plant import (
     ACT_BRAKE,
@@ -97,7 +97,7 @@ V_STATUS = 11  # the drives' status word while no drive fault is injected
 V_SIZE = 12
 
 
-@njit
+@njit_inline
 def exchange_k(V: np.ndarray, A: np.ndarray, D: np.ndarray, P: np.ndarray, X: np.ndarray, I: np.ndarray,  # noqa: E741
                patient: bool, hand_force: np.ndarray, command: np.ndarray, tau_dist: np.ndarray,
                f_ext: np.ndarray, meas: np.ndarray, rpc: np.ndarray, tau: np.ndarray,

@@ -565,7 +565,7 @@ def _telemetry(sens: np.ndarray, K: np.ndarray, out: np.ndarray, D: np.ndarray, 
     row[T_THERAPY + 3] = D[D_THERAPY + TW_ERROR]
 
 
-@njit
+@njit_inline
 def rt_cycle(sens: np.ndarray, K: np.ndarray, S: np.ndarray, S0: np.ndarray, out: np.ndarray, ref: np.ndarray,
              staged: np.ndarray, staged_serial: float, D: np.ndarray, L: np.ndarray, K_staged: np.ndarray,
              S0_staged: np.ndarray, ring: np.ndarray, ring_seq: np.ndarray, row: np.ndarray, tau: np.ndarray,
