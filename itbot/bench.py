@@ -126,10 +126,11 @@ def bench_sim(quick: bool) -> dict[str, Any]:
 
 
 def bench_sim_cost(periods: int) -> dict[str, float]:
-    """Where a simulated period goes (us, full fidelity, a session holding after enable): the
-    simulator's loop (`itbot.sim._drive`: plant exchange, then the daemon's RT cycle), the plant's
-    compiled exchange alone and the RT cycle alone, each in a compiled loop of `periods` periods on
-    the session's own arrays, best of 3, side by side in one run."""
+    """Where a simulated period goes (us of the thread's CPU time, full fidelity, a session holding
+    after enable): the simulator's loop (`itbot.sim._drive`: plant exchange, then the daemon's RT
+    cycle), the plant's compiled exchange alone and the RT cycle alone, each in a compiled loop of
+    `periods` periods on the session's own arrays, best of 3, side by side in one run. CPU time, not
+    wall: on a shared machine the wall clock mostly measures the wait for a core."""
     from itbot import sim
     from model.params import DEFAULT_PARAMS
     from rt_core import control
@@ -152,9 +153,9 @@ def bench_sim_cost(periods: int) -> dict[str, float]:
                      ("cycle_us", lambda: sim.repeat_cycle(cycle, periods))):
         best = math.inf
         for _ in range(3):
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             fn()
-            best = min(best, (time.perf_counter() - t0) / periods * 1e6)
+            best = min(best, (time.thread_time() - t0) / periods * 1e6)
         out[name] = best
     return out
 
@@ -533,8 +534,9 @@ def format_report(r: dict[str, Any]) -> str:
         lines.append(f"   {label:<44}{s['rtf_median']:8.0f}x ({s['rtf_min']:.0f} - {s['rtf_max']:.0f}); "
                      f"in CPU time {s['rtf_cpu_median']:.0f}x (load average {s['load_average']:.1f})")
     c = sim["cost"]
-    lines.append(f"   per period, full fidelity, holding: simulator loop {c['loop_us']:.2f} us; alone: plant "
-                 f"exchange {c['exchange_us']:.2f} us, the daemon's RT cycle {c['cycle_us']:.2f} us")
+    lines.append(f"   per period, full fidelity, holding, CPU time: simulator loop {c['loop_us']:.2f} us; "
+                 f"alone: plant exchange {c['exchange_us']:.2f} us, the daemon's RT cycle "
+                 f"{c['cycle_us']:.2f} us")
     if "mujoco" in sim:
         s = sim["mujoco"]
         lines.append(f"   {'MuJoCo, same arm, rigid body, 50 us Euler':<44}{s['rtf_median']:8.0f}x "
