@@ -123,8 +123,9 @@ class ReferenceController:
         # time update with the flat input actually applied
         self.x = self.Ad @ self.x + self.Bd @ vt_applied
         self.P = self.Ad @ self.P @ self.Ad.T + self.Q
+        trig = [np.sin(q_hat[0]), np.cos(q_hat[0]), np.sin(q_hat[1]), np.cos(q_hat[1])]
         return np.concatenate([tau, tau / self.torque_per_amp, q_hat, dq_hat, d_hat, vt_applied, innov,
-                               sat, tau_raw])
+                               sat, tau_raw, trig])
 
 
 
