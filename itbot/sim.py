@@ -339,8 +339,9 @@ def _log_row(r: np.ndarray, sens: np.ndarray, out: np.ndarray, DS: np.ndarray, r
 def repeat_exchange(plant: tuple, tau: np.ndarray, sens: np.ndarray, n: int) -> None:
     """n exchanges of the virtual plant (`plant` = its kernel_args()) with a fixed actuation: the
     plant's share of `_drive`, for `itbot bench`."""
-    for _ in range(n):
-        exchange_k(*plant, tau, sens)
+    V, A, D, P, X, I, patient, hand, command, tau_dist, f_ext, meas, rpc = plant  # noqa: E741
+    for _ in range(n):  # the arguments spelt out: Numba cannot inline a call with *args
+        exchange_k(V, A, D, P, X, I, patient, hand, command, tau_dist, f_ext, meas, rpc, tau, sens)
 
 
 @njit
