@@ -14,7 +14,7 @@ import pytest
 from numba.core.errors import NumbaError
 
 from model import jit
-from model.jit import KEEP_CACHES, cache_dir, njit, prune_caches, use_cache
+from model.jit import KEEP_CACHES, cache_dir, njit, njit_inline, prune_caches, use_cache
 
 HASHES = [f"{k:016x}" for k in range(1, 7)]  # numba-0000000000000001 ... 06
 
@@ -124,13 +124,36 @@ def _views_only(a):
     return a[1] + a[4]
 
 
+@njit_inline
+def _add_into_inlined(row, value):
+    for i in range(row.shape[0]):
+        row[i] += value
+
+
+@njit
+def _views_through_an_inlined_kernel(a):
+    _add_into_inlined(a[1:3], 2.0)
+    _add_into_inlined(a[3:], -1.0)
+    return a[1] + a[4]
+
+
 def test_a_kernel_that_allocates_does_not_compile():
-    """Both compile with Numba's runtime (numba.njit): the error is the missing allocator."""
+    """Both compile with Numba's runtime (numba.njit): the error is the missing allocator; an
+    inlined kernel (njit_inline) obeys the same rule."""
     copy_args = (np.zeros((2, 2)), np.ones((1, 2, 2)))
     for fn, args in ((_allocates, (3,)), (_copies_through_a_temporary, copy_args)):
         numba.njit(fn)(*args)
-        with pytest.raises(NumbaError):
-            njit(fn)(*args)
+        for compile_rt in (njit, njit_inline):
+            with pytest.raises(NumbaError):
+                compile_rt(fn)(*args)
+
+
+def test_an_inlined_kernel_works_on_the_callers_views_and_from_python():
+    a = np.arange(5.0)
+    assert _views_through_an_inlined_kernel(a) == 3.0 + 3.0
+    assert a.tolist() == [0.0, 3.0, 4.0, 2.0, 3.0]
+    _add_into_inlined(a, 1.0)  # called from Python it is an ordinary kernel
+    assert a.tolist() == [1.0, 4.0, 5.0, 3.0, 4.0]
 
 
 def test_a_kernel_on_views_compiles_and_writes_the_callers_array():
