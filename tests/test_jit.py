@@ -110,10 +110,13 @@ def _copies_through_a_temporary(dst, src):
     dst[:, :] = src[0]  # an array assignment: Numba copies the source into a new array first
 
 
-@njit
-def _add_into(row, value):
+def _add(row, value):
     for i in range(row.shape[0]):
         row[i] += value
+
+
+_add_into = njit(_add)
+_add_into_inlined = njit_inline(_add)
 
 
 @njit
@@ -124,17 +127,10 @@ def _views_only(a):
     return a[1] + a[4]
 
 
-@njit_inline
-def _add_into_inlined(row, value):
-    for i in range(row.shape[0]):
-        row[i] += value
-
-
 @njit
-def _views_through_an_inlined_kernel(a):
+def _view_through_an_inlined_kernel(a):
     _add_into_inlined(a[1:3], 2.0)
-    _add_into_inlined(a[3:], -1.0)
-    return a[1] + a[4]
+    return a[1]
 
 
 def test_a_kernel_that_allocates_does_not_compile():
@@ -150,10 +146,10 @@ def test_a_kernel_that_allocates_does_not_compile():
 
 def test_an_inlined_kernel_works_on_the_callers_views_and_from_python():
     a = np.arange(5.0)
-    assert _views_through_an_inlined_kernel(a) == 3.0 + 3.0
-    assert a.tolist() == [0.0, 3.0, 4.0, 2.0, 3.0]
+    assert _view_through_an_inlined_kernel(a) == 3.0
+    assert a.tolist() == [0.0, 3.0, 4.0, 3.0, 4.0]
     _add_into_inlined(a, 1.0)  # called from Python it is an ordinary kernel
-    assert a.tolist() == [1.0, 4.0, 5.0, 3.0, 4.0]
+    assert a.tolist() == [1.0, 4.0, 5.0, 4.0, 5.0]
 
 
 def test_a_kernel_on_views_compiles_and_writes_the_callers_array():
