@@ -420,8 +420,11 @@ def test_teach_and_replay_from_the_command_line(tmp_path, capsys):
         d.ok("enable")
         ep = ["--endpoint", d.cmd, "--telemetry-endpoint", d.tel]
 
-        def hand():
-            for force, hold in (([0.0, 0.0], 0.6), ([6.0, 0.0], 1.0), ([-6.0, 0.0], 1.0), ([0.0, 0.0], 0.1)):
+        def hand():  # pushes once teaching has put the arm in free-drive, so its 2.4 s fit in the 4 s
+            deadline = time.monotonic() + 30.0
+            while d.status()["mode"] != "FREE_DRIVE" and time.monotonic() < deadline:
+                time.sleep(0.02)
+            for force, hold in (([0.0, 0.0], 0.3), ([6.0, 0.0], 1.0), ([-6.0, 0.0], 1.0), ([0.0, 0.0], 0.1)):
                 time.sleep(hold)
                 assert d.ok("inject_fault", {"fault": "hand_force", "force": force})["fault"] == "hand_force"
                 if force[0]:
@@ -430,13 +433,13 @@ def test_teach_and_replay_from_the_command_line(tmp_path, capsys):
         pusher = threading.Thread(target=hand)
         pusher.start()
         spec_file, figure = tmp_path / "taught.json", tmp_path / "taught.png"
-        assert main(["hmi", *ep, "teach", str(spec_file), "--duration", "3.5", "--plot", str(figure)]) == 0
+        assert main(["hmi", *ep, "teach", str(spec_file), "--duration", "4.0", "--plot", str(figure)]) == 0
         pusher.join()
         assert f"replay: itbot hmi run --spec {spec_file}" in capsys.readouterr().out
         assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         spec = json.loads(spec_file.read_text())
         points = np.array(spec["params"]["points"])
-        assert spec["task"] == "replay" and 150 < len(points) <= 176  # 3.5 s at 20 ms
+        assert spec["task"] == "replay" and 150 < len(points) <= 201  # 4 s at 20 ms
         assert np.ptp(points[:, 0]) > 0.05  # the hand moved it
         assert d.wait_mode("ENABLED")["mode"] == "ENABLED"  # free-drive off: a smooth stop if it still moved
         assert main(["hmi", *ep, "run", "--spec", str(spec_file), "--wait"]) == 0
