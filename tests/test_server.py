@@ -580,17 +580,18 @@ def test_a_garbage_flood_on_the_estop_endpoint_is_dropped_in_the_kernel_and_an_e
     e-stop-only filter on the socket, so the kernel drops the rest of the flood before it is queued
     (the thread sees none of it) while e-stops pass; after ESTOP_FLOOD_HOLD_S refusals are answered
     again."""
-    monkeypatch.setattr(server_module, "ESTOP_FLOOD_HOLD_S", 0.5)
+    monkeypatch.setattr(server_module, "ESTOP_FLOOD_HOLD_S", 1.0)
     daemon, _, datagrams, udp, _ = stuck
     flood = 200
     for k in range(flood):
         udp.send(b"\xc1 %d" % k)
-    wait_for(lambda: datagrams.stats()["datagrams"] == flood)
+    wait_for(lambda: datagrams.stats()["flood_filter_on"])
+    time.sleep(0.1)  # what was queued before the filter went on is read (and discarded) meanwhile
     stats = datagrams.stats()
     assert stats["floods"] == 1 and stats["flood_filter_on"]
-    answered = stats["refused"][P.BAD_REQUEST]
-    assert stats["unanswered"] == flood - answered > 0  # beyond the error-reply rate: discarded unread
-    assert answered <= server_module.ESTOP_ERROR_RATE + 10
+    answered, seen = stats["refused"][P.BAD_REQUEST], stats["datagrams"]
+    assert stats["unanswered"] == seen - answered > 0  # beyond the error-reply rate: discarded unread
+    assert answered <= server_module.ESTOP_ERROR_BURST + 10 and seen <= flood  # (+ refills while sending)
     for k in range(100):  # while the filter is on, the kernel drops these: never read, never answered
         udp.send(msgpack.packb({"cmd": "status", "id": k}))
     udp.send(msgpack.packb({"cmd": "estop", "id": 77}))
@@ -599,8 +600,8 @@ def test_a_garbage_flood_on_the_estop_endpoint_is_dropped_in_the_kernel_and_an_e
         replies.append(msgpack.unpackb(udp.recv(65536), raw=False))
     assert replies[-1]["id"] == 77 and daemon.mode == S.MODE_ESTOP
     assert len(replies) - 1 == answered  # the replies before it: the flood's first refusals, no status
-    assert datagrams.stats()["datagrams"] == flood + 1 and datagrams.stats()["estops"] == 1
-    wait_for(lambda: not datagrams.stats()["flood_filter_on"], 0.5 + 1.0)  # the poll's wake-up: 50 ms
+    assert datagrams.stats()["datagrams"] == seen + 1 and datagrams.stats()["estops"] == 1
+    wait_for(lambda: not datagrams.stats()["flood_filter_on"], 1.0 + 1.0)  # the poll's wake-up: 50 ms
     reply = datagram_call(udp, {"cmd": "status", "id": 5})  # off again: refusals answered
     assert reply["id"] == 5 and reply["error"]["code"] == P.BAD_REQUEST
 
