@@ -121,6 +121,7 @@ def run_scenario(name: str, fidelity: str, duration: float | None = None,
                  controller: control.ControllerConfig | None = None,
                  interaction: InteractionConfig | None = None, hall_faults: tuple[HallFault, ...] = (),
                  jitter: SetpointJitter | None = None,
+                 enable_with: control.ControllerConfig | None = None,
                  safety: SafetyConfig | None = None, therapy_config: TherapyConfig | None = None,
                  therapy: tuple[int, float, float, float] | None = None) -> tuple[SimResult, tr.Trajectory]:
     """Run one scenario; KeyError-free: unknown names raise ValueError listing the valid ones.
@@ -129,8 +130,10 @@ def run_scenario(name: str, fidelity: str, duration: float | None = None,
     machine it drives (default: the same). `controller` and `interaction` replace the scenario's own
     (the patient model: None keeps the scenario's preset, `interaction_preset("none")` exerts no
     force). `hall_faults` and `jitter` break the FPGA emulation's sensing and the RT timing (full
-    fidelity). `safety` replaces the scenario's limits of the RT cycle. `therapy_config`, `therapy`: the
-    `[therapy]` table and the task's therapy mode (`itbot.sim.simulate`)."""
+    fidelity). `enable_with`: the controller the session enables with before switching to its own
+    (default: the scenario's, e.g. paper-s3-literal's tuned filter). `safety` replaces the scenario's
+    limits of the RT cycle. `therapy_config`, `therapy`: the `[therapy]` table and the task's
+    therapy mode (`itbot.sim.simulate`)."""
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(SCENARIOS)}")
     p = params or DEFAULT_PARAMS
@@ -150,7 +153,7 @@ def run_scenario(name: str, fidelity: str, duration: float | None = None,
     result = simulate(ref, dist, controller or sc.controller(), fidelity, p, inter, scenario=name,
                       quiet=quiet, plant_params=plant_params, hall_faults=hall_faults, late_substeps=late,
                       safety=safety or sc.safety(), limits_lifted=traj.limits_lifted,
-                      enable_with=None if sc.enable_with is None else sc.enable_with(),
+                      enable_with=enable_with or (None if sc.enable_with is None else sc.enable_with()),
                       therapy_config=therapy_config, therapy=therapy)
     if traj.limits_lifted:
         result.notes.append("joint limits lifted for this scenario (the paper's sinusoid leaves "

@@ -160,7 +160,10 @@ class SimResult:
         m["cart_max_err_m"] = m["cart_max_err_mm"] / 1e3
         m["max_abs_tau_nm"] = np.abs(self.col(LOG_TAU)).max(axis=0).tolist()
         m["saturated_cycles"] = self.col(LOG_SAT).sum(axis=0).astype(int).tolist()
-        m["ripple_rest_nm"] = rest_ripple(self.t, self.col(LOG_DQREF), self.col(LOG_TAU))
+        # the task's dwells only: after a latched fault the reference stops and the stop's torque is
+        # no hold a patient feels as ripple
+        calm = np.searchsorted(self.t, min(t for t, _, _ in self.faults)) if self.faults else self.t.shape[0]
+        m["ripple_rest_nm"] = rest_ripple(self.t[:calm], self.col(LOG_DQREF)[:calm], self.col(LOG_TAU)[:calm])
         m["faults"] = [f"{name} j{joint} at {t:.3f} s" if joint else f"{name} at {t:.3f} s"
                        for t, name, joint in self.faults]
         m["final_mode"] = MODE_NAMES[int(self.log[-1, LOG_MODE])]

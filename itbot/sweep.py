@@ -38,7 +38,9 @@ from rt_core.trajectory import Trajectory
 PHYSICAL = ("robot", "joint1", "joint2", "amplifier")  # sections a plant may differ in ([timing] may not)
 SCENARIO_CONTROLLERS = ("fbc", "fbc_dfk", "literal")
 """Controller names resolved per scenario: its own controller as plain FBC, as FBC + DFK, and with the
-paper's literal covariances (P0 = Q = R = 10 I)."""
+paper's literal covariances (P0 = Q = R = 10 I). The literal filter cannot settle from rest with the
+torque off, so its runs enable with the scenario's own filter and switch while holding, as the
+`paper-s3-literal` scenario does (itbot.scenarios)."""
 PATIENT_SCENARIO = "scenario"  # patient preset name meaning "the scenario's own"
 DISTRIBUTIONS = ("scale", "uniform", "choice", "value")
 
@@ -194,7 +196,10 @@ class SweepSpec:
             t = frac * (self.duration or _scenario_duration(scenario, json.dumps(self.params)))
             faults = (HallFault(joint, kind, t, duration=value) if kind == "stuck"
                       else HallFault(joint, kind, t, counts=int(value)),)
-        return Case(run, plant, scenario, self.controllers[c][0], self.controller(c, scenario), draw, faults)
+        label = self.controllers[c][0]
+        literal = label == "literal" and self.controllers[c][1] is None
+        return Case(run, plant, scenario, label, self.controller(c, scenario), draw, faults,
+                    SCENARIOS[scenario].controller() if literal else None)
 
     def draw_plant(self, plant: int) -> dict[str, Any]:
         """Everything random about plant sample `plant`, from its own generator, in a fixed order."""
@@ -261,6 +266,7 @@ class Case:
     controller: control.ControllerConfig
     draw: dict[str, Any]
     faults: tuple[HallFault, ...]
+    enable_with: control.ControllerConfig | None = None  # the session enables with this, then switches
 
 
 ISSUE16_PLANTS = (
@@ -468,7 +474,8 @@ def simulate_case(spec: SweepSpec, run: int, quiet: bool = True) -> tuple[Case, 
     jitter = SetpointJitter(draw["jitter_mean"], draw["jitter_seed"]) if draw["jitter_mean"] > 0 else None
     result, traj = run_scenario(case.scenario, spec.fidelity, spec.duration, spec.nominal, quiet,
                                 plant_params=spec.plant_params(draw["plant"]), controller=case.controller,
-                                interaction=inter, hall_faults=case.faults, jitter=jitter)
+                                interaction=inter, hall_faults=case.faults, jitter=jitter,
+                                enable_with=case.enable_with)
     return case, result, traj
 
 
@@ -513,8 +520,9 @@ def run_chunk(spec: SweepSpec, runs: Sequence[int]) -> list[dict[str, Any]]:
 def warm_up(spec: SweepSpec) -> None:
     """Load (or compile, once, into the on-disk cache) the simulator's kernels in this process: a
     0.1 s run of the first case. Workers call it once, so no run's timing includes the compile."""
-    first = spec.scenarios[0]
-    run_scenario(first, spec.fidelity, 0.1, spec.nominal, controller=spec.controller(0, first))
+    first = spec.case(0)
+    run_scenario(first.scenario, spec.fidelity, 0.1, spec.nominal, controller=first.controller,
+                 enable_with=first.enable_with)
 
 
 # ------------------------------------------------------------------ execution
@@ -719,8 +727,9 @@ SUMMARY_METRICS = tuple(c for c, _, _ in METRIC_COLUMNS) + ("sat j1 [s]", "sat j
 
 def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per (scenario, controller): runs, median / p95 / max of every metric (NaN where a metric does
-    not apply, e.g. the ripple at rest of a reference that never rests), runs with a safety fault
-    and runs whose torque saturated at all."""
+    not apply, e.g. the ripple at rest of a reference that never rests, or no run started), runs with
+    a safety fault, runs that latched one before their task started (no metrics: the statistics are
+    over the others) and runs whose torque saturated at all."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for row in rows:
         groups.setdefault((row["scenario"], row["controller"]), []).append(row)
@@ -733,9 +742,11 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             entry[metric] = ((float(np.median(x)), float(np.percentile(x, 95)), float(x.max())) if x.size
                              else (math.nan, math.nan, math.nan))
         entry["runs with faults"] = sum(r["faults [-]"] > 0 for r in group)
+        entry["runs not started"] = sum(math.isnan(r["mae j1 [rad]"]) for r in group)
         entry["saturated runs"] = sum(r["sat j1 [s]"] + r["sat j2 [s]"] > 0 for r in group)
-        worst = max(group, key=lambda r: max(r["mae j1 [rad]"], r["mae j2 [rad]"]))
-        entry["worst run"] = worst["run"]
+        started = [r for r in group if not math.isnan(r["mae j1 [rad]"])]
+        worst = max(started, key=lambda r: max(r["mae j1 [rad]"], r["mae j2 [rad]"]), default=None)
+        entry["worst run"] = None if worst is None else worst["run"]
         out.append(entry)
     return out
 
@@ -753,24 +764,31 @@ def summary_markdown(summary: list[dict[str, Any]], out_dir: str) -> str:
         for metric in SUMMARY_METRICS:
             if all(math.isnan(e[metric][0]) for e in entries):
                 continue
-            cells = " | ".join(" / ".join(f"{v:.3g}" for v in e[metric]) for e in entries)
+            cells = " | ".join(" / ".join(f"{v:.3g}" for v in e[metric]) if math.isfinite(e[metric][0])
+                               else "—" for e in entries)
             lines.append(f"| {metric} | {cells} |")
         faulted = " | ".join(str(e["runs with faults"]) for e in entries)
         saturated = " | ".join(str(e["saturated runs"]) for e in entries)
+        not_started = " | ".join(str(e["runs not started"]) for e in entries)
         lines.append(f"| runs with safety faults [-] | {faulted} |")
+        lines.append(f"| of them, faulted before the task started [-] | {not_started} |")
         lines.append(f"| runs with saturated torque [-] | {saturated} |")
-        worst = " | ".join(f"`{out_dir}:{e['worst run']}`" for e in entries)
+        worst = " | ".join("—" if e["worst run"] is None else f"`{out_dir}:{e['worst run']}`"
+                           for e in entries)
         lines.append(f"| worst MAE run | {worst} |")
         lines.append("")
     lines.append(f"Replay a run: `itbot sim --from-sweep {out_dir}:RUN` (RUN from runs.csv). Safety faults: "
-                 "what the RT cycle latched in the run (the daemon's cycle, the scenario's limits).")
+                 "what the RT cycle latched in the run (the daemon's cycle, the scenario's limits); a run "
+                 "that faulted before its task started (settling, enable, the hold before the task) has no "
+                 "tracking metrics, so the statistics are over the others; — : no run to measure.")
     return "\n".join(lines) + "\n"
 
 
-def plot_distributions(path: Path, rows: list[dict[str, Any]], scenario: str) -> Path:
+def plot_distributions(path: Path, rows: list[dict[str, Any]], scenario: str) -> Path | None:
     """Box plots per controller of the run metrics of one scenario: joint MAE and max error in
     degrees, Cartesian max error in mm, torque ripple at rest in N m (log scale: controllers differ
-    by orders of magnitude)."""
+    by orders of magnitude). None, and no file, when no run of the scenario has a metric (none
+    started its task)."""
     from hmi import units
     from hmi.plots import _save, plt
 
@@ -784,6 +802,8 @@ def plot_distributions(path: Path, rows: list[dict[str, Any]], scenario: str) ->
               ("ripple j1 [N m]", "joint 1 torque ripple at rest", units.TORQUE.unit, 1.0),
               ("ripple j2 [N m]", "joint 2 torque ripple at rest", units.TORQUE.unit, 1.0)]
     panels = [p for p in panels if any(math.isfinite(r[p[0]]) for r in group)]
+    if not panels:
+        return None
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 4.5), squeeze=False)
     for ax, (column, title, unit, scale) in zip(axes[0], panels, strict=True):
         data = [[scale * r[column] for r in group if r["controller"] == c and math.isfinite(r[column])]
@@ -810,9 +830,8 @@ def write_results(out: Path, spec: SweepSpec, rows: list[dict[str, Any]]) -> lis
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     (out / "summary.md").write_text(summary_markdown(summary, str(out)))
     files += [out / "sweep.json", out / "summary.json", out / "summary.md"]
-    for scenario in spec.scenarios:
-        files.append(plot_distributions(out / f"{scenario}.png", rows, scenario))
-    return files
+    figures = (plot_distributions(out / f"{scenario}.png", rows, scenario) for scenario in spec.scenarios)
+    return files + [f for f in figures if f is not None]
 
 
 def load_run(reference: str) -> tuple[SweepSpec, int]:

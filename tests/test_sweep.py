@@ -248,3 +248,52 @@ def test_faults_latch_in_the_simulated_session_as_in_the_daemon():
                          safety=SafetyConfig())[0]
     t, name, joint = stuck.faults[0]
     assert name == "SENSOR_STUCK" and joint == 1 and 0.5 < t < 0.6
+
+
+def test_literal_runs_enable_with_the_scenarios_own_filter():
+    """The paper's literal filter (P0 = Q = R = 10 I) never reads still with the torque off, so a sweep
+    that enabled with it measured nothing (every run NOT_STARTED). Its runs enable with the scenario's
+    own filter and switch while holding, as the paper-s3-literal scenario does: the task starts and
+    the literal filter's own failure is what the row records."""
+    spec = SweepSpec(plants=1, scenarios=("paper-s3",), controllers=(("literal", None),), duration=1.5)
+    case = spec.case(0)
+    assert case.enable_with == control.preset("paper-s3", kind="fbc_dfk")
+    assert case.controller.p0 == control.PRESETS["paper"].p0 != case.enable_with.p0
+    row = run_case(spec, 0)
+    assert np.isfinite(row["mae j1 [rad]"]) and "NOT_STARTED" not in row["first fault"]
+    assert row["mae j1 [rad]"] > 0.01  # the literal filter's error, far above the tuned one's 0.0004 rad
+
+
+def test_the_ripple_at_rest_ends_at_the_first_fault():
+    """After a latched fault the reference stops and the arm is stopped and held: that stop is not a
+    dwell of the task, so it is not ripple at rest (plain FBC on S2 has no dwell before its fault;
+    the stop's hold alone would read 3 N m)."""
+    from itbot.sim import LOG_DQREF, LOG_TAU, rest_ripple
+    from rt_core.safety import SafetyConfig
+
+    r, _ = run_scenario("paper-s2", "full", 3.0, safety=SafetyConfig())
+    assert r.faults[0][1] == "FOLLOWING_ERROR" and r.faults[0][0] < 1.0
+    assert min(rest_ripple(r.t, r.col(LOG_DQREF), r.col(LOG_TAU))) > 0.1  # the stop's hold, were it counted
+    assert all(np.isnan(r.metrics()["ripple_rest_nm"]))
+
+
+def test_runs_that_never_started_are_counted_not_averaged(tmp_path):
+    """Runs that latched a fault before their task started have no metrics: the table counts them, its
+    statistics are over the others, a metric no run has reads —, and no figure is drawn for a
+    scenario none of whose runs started."""
+    from itbot.sweep import summarize, summary_markdown, write_results
+
+    rows = [run_case(SMALL, r) for r in (0, 1)]  # plant 0, paper-s3: fbc, fbc_dfk
+    never = dict(rows[0], run=99, controller="fbc_dfk", **{c: float("nan") for c in rows[0] if "[rad]" in c
+                                                            or "[m]" in c or "ripple" in c})
+    never["faults [-]"], never["first fault"] = 1, "NOT_STARTED j0 at nan s"
+    summary = {e["controller"]: e for e in summarize(rows + [never])}
+    assert summary["fbc_dfk"]["runs"] == 2 and summary["fbc_dfk"]["runs not started"] == 1
+    assert summary["fbc_dfk"]["mae j1 [rad]"][0] == rows[1]["mae j1 [rad]"]  # over the started run
+    assert summary["fbc_dfk"]["worst run"] == 1
+    text = summary_markdown(summarize([never]), "out")
+    assert "| mae j1 [rad] |" not in text and "| of them, faulted before the task started [-] | 1 |" in text
+    assert "| worst MAE run | — |" in text
+    spec = replace(SMALL, scenarios=("paper-s3",))
+    files = write_results(tmp_path, spec, [never])
+    assert not (tmp_path / "paper-s3.png").exists() and all(f.exists() for f in files)
