@@ -787,7 +787,8 @@ def summary_markdown(summary: list[dict[str, Any]], out_dir: str) -> str:
 def plot_distributions(path: Path, rows: list[dict[str, Any]], scenario: str) -> Path | None:
     """Box plots per controller of the run metrics of one scenario: joint MAE and max error in
     degrees, Cartesian max error in mm, torque ripple at rest in N m (log scale: controllers differ
-    by orders of magnitude). None, and no file, when no run of the scenario has a metric (none
+    by orders of magnitude), each controller labelled with how many of its runs started their task
+    (the others have no metrics). None, and no file, when no run of the scenario has a metric (none
     started its task)."""
     from hmi import units
     from hmi.plots import _save, plt
@@ -804,12 +805,15 @@ def plot_distributions(path: Path, rows: list[dict[str, Any]], scenario: str) ->
     panels = [p for p in panels if any(math.isfinite(r[p[0]]) for r in group)]
     if not panels:
         return None
+    # the boxes hold the runs that started their task: say how many of each controller's did
+    ticks = [f"{c}\n{sum(math.isfinite(r['mae j1 [rad]']) for r in group if r['controller'] == c)} of "
+             f"{sum(r['controller'] == c for r in group)} started" for c in labels]
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 4.5), squeeze=False)
     for ax, (column, title, unit, scale) in zip(axes[0], panels, strict=True):
         data = [[scale * r[column] for r in group if r["controller"] == c and math.isfinite(r[column])]
                 for c in labels]
         ax.boxplot([d if d else [math.nan] for d in data], whis=(5, 95))
-        ax.set_xticks(range(1, len(labels) + 1), labels, rotation=30, ha="right", fontsize=8)
+        ax.set_xticks(range(1, len(labels) + 1), ticks, rotation=30, ha="right", fontsize=8)
         ax.set_yscale("log")
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(f"{title} ({unit})", fontsize=8)
