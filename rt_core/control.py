@@ -29,7 +29,8 @@ from model.arm import P_SIZE, bias_sc_k, jacobian_sc_k, mass_sc_k, pack_model, s
 from model.jit import njit
 from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core import dfk
-from rt_core.dfk import K_DFK_SIZE, S_DFK_SIZE, S_X, measurement_update_k, row_update_k, time_update_k
+from rt_core.dfk import (K_DFK_SIZE, S_DFK_SIZE, S_X, measurement_update_k, noisy_row_update_k, row_update_k,
+                         time_update_k)
 from wire.layout import Field, Layout
 
 KINDS = ("fbc", "fbc_dfk")
@@ -359,13 +360,40 @@ def _edge_update_k(K: np.ndarray, S: np.ndarray, j: int, z: np.ndarray) -> float
     if math.isfinite(age):
         a2 = 0.5 * age * age
         return row_update_k(K, S, j, z[Z_EDGE + j] - a2 * S[S_VT + j], 1.0, -age, a2, -a2 * age / 3.0)
-    th = S[S_X + 2 * j]
     half = 0.5 * K[K_RES + j]
+    bin_var = K[K_RES + j] * K[K_RES + j] / 12.0
+    p_th = S[S_P + 16 * j]
+    if p_th > bin_var:
+        noisy_row_update_k(S, j, z[Z_Q + j], 1.0, 0.0, 0.0, 0.0, p_th * bin_var / (p_th - bin_var))
+    th = S[S_X + 2 * j]
     if th < z[Z_Q + j] - half:
         return row_update_k(K, S, j, z[Z_Q + j] - half, 1.0, 0.0, 0.0, 0.0)
     if th > z[Z_Q + j] + half:
         return row_update_k(K, S, j, z[Z_Q + j] + half, 1.0, 0.0, 0.0, 0.0)
     return 0.0
+
+
+@njit
+def torque_onset_k(K: np.ndarray, S: np.ndarray, S0: np.ndarray) -> None:
+    """The torque comes on (enable): forget the disturbance the filter learnt with the drives off.
+    While the brakes held the arm against gravity, the filter explained the missing fall as a
+    disturbance equal to gravity; compensating it would cancel the gravity feed-forward exactly when
+    the brakes open. In "edges" measurement also forget how sure it was (the disturbance's rows and
+    columns of P back to the prior's, S0), so the first edges after the release teach a model error
+    (a plant mounted otherwise than the model says) at once rather than at the slow rate the hold
+    settled to, and empty the feedback smoothing's stages, which hold the drives-off feedback (with
+    that disturbance in it) and would feed it to the released arm (docs/CONTROL.md "Smooth hold")."""
+    for i in range(4, 8):
+        S[S_X + i] = 0.0
+    if K[K_MEASUREMENT] > 0.5:
+        for j in range(2):
+            p = S_P + 16 * j
+            for a in range(2, 4):  # d and dd in the joint's block [th, dth, d, dd]
+                for b in range(4):
+                    S[p + 4 * a + b] = S0[p + 4 * a + b]
+                    S[p + 4 * b + a] = S0[p + 4 * b + a]
+        for i in range(4):
+            S[S_SMOOTH + i] = 0.0
 
 
 @njit
@@ -406,7 +434,7 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     """
     rest1 = ref[1] == 0.0 and ref[2] == 0.0  # the joint's reference rests: the hold's settings apply
     rest2 = ref[4] == 0.0 and ref[5] == 0.0
-    if K[K_MEASUREMENT] > 0.5:
+    if K[K_MEASUREMENT] > 0.5 and torque_on:
         out[O_INNOV] = _edge_update_k(K, S, 0, q_meas)
         out[O_INNOV + 1] = _edge_update_k(K, S, 1, q_meas)
     else:

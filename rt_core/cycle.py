@@ -47,6 +47,7 @@ from rt_core.control import (
     hand_torque_k,
     new_controller_state,
     pack_controller,
+    torque_onset_k,
 )
 from rt_core.dfk import S_X
 from rt_core.effort import EF_SIZE, W_SIZE, EffortConfig, effort_step_k, pack_effort
@@ -526,16 +527,6 @@ def _brake_step(sens: np.ndarray, D: np.ndarray, L: np.ndarray, mode: int) -> No
 
 
 @njit
-def _torque_onset(S: np.ndarray) -> None:
-    """The torque comes on (enable): forget the disturbance the filter learnt with the drives off.
-    While the brakes held the arm against gravity, the filter explained the missing fall as a
-    disturbance equal to gravity; compensating it would cancel the gravity feed-forward exactly when
-    the brakes open."""
-    for i in range(4, 8):
-        S[S_X + i] = 0.0
-
-
-@njit
 def _telemetry(sens: np.ndarray, K: np.ndarray, out: np.ndarray, D: np.ndarray, tau: np.ndarray,
                row: np.ndarray, t: float, mode: int, on: bool, late_ns: int, period_ns: int,
                exec_ns: int, xr: float, yr: float) -> None:
@@ -622,7 +613,7 @@ def rt_cycle(sens: np.ndarray, K: np.ndarray, S: np.ndarray, S0: np.ndarray, out
         mode = MODE_ESTOP
     _brake_step(sens, D, L, mode)
     if not torque_on and torque_commanded(D, mode):
-        _torque_onset(S)
+        torque_onset_k(K, S, S0)
     on = torque_on and torque_commanded(D, mode)
     tau[0] = out[O_TAU] if on else 0.0
     tau[1] = out[O_TAU + 1] if on else 0.0

@@ -116,9 +116,17 @@ def row_update_k(K: np.ndarray, S: np.ndarray, j: int, z: float, c0: float, c1: 
                  c3: float) -> float:
     """Correct joint j's estimate with a scalar measurement z = c [th, dth, d, dd] + noise of variance
     R_j, for any row c (the edge-timed angle of docs/CONTROL.md); returns the innovation z - c x.
+    With c = [1, 0, 0, 0] it is `measurement_update_k`."""
+    return noisy_row_update_k(S, j, z, c0, c1, c2, c3, K[K_R + j])
+
+
+@njit
+def noisy_row_update_k(S: np.ndarray, j: int, z: float, c0: float, c1: float, c2: float, c3: float,
+                       r: float) -> float:
+    """`row_update_k` with the measurement's noise variance r given instead of R_j.
 
     h = P c^T, s = c h + r, x += h (z - c x) / s, P -= h h^T / s (upper triangle, mirrored, so P
-    stays exactly symmetric). With c = [1, 0, 0, 0] it is `measurement_update_k`.
+    stays exactly symmetric).
     """
     p = S_P + 16 * j
     i0 = 2 * j
@@ -130,7 +138,7 @@ def row_update_k(K: np.ndarray, S: np.ndarray, j: int, z: float, c0: float, c1: 
     h1 = c0 * S[p + 4] + c1 * S[p + 5] + c2 * S[p + 6] + c3 * S[p + 7]
     h2 = c0 * S[p + 8] + c1 * S[p + 9] + c2 * S[p + 10] + c3 * S[p + 11]
     h3 = c0 * S[p + 12] + c1 * S[p + 13] + c2 * S[p + 14] + c3 * S[p + 15]
-    inv_s = 1.0 / (c0 * h0 + c1 * h1 + c2 * h2 + c3 * h3 + K[K_R + j])
+    inv_s = 1.0 / (c0 * h0 + c1 * h1 + c2 * h2 + c3 * h3 + r)
     S[S_X + i0] += h0 * inv_s * innov
     S[S_X + i1] += h1 * inv_s * innov
     S[S_X + i2] += h2 * inv_s * innov
