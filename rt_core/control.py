@@ -29,15 +29,23 @@ from model.arm import P_SIZE, bias_sc_k, jacobian_sc_k, mass_sc_k, pack_model, s
 from model.jit import njit
 from model.params import DEFAULT_PARAMS, ItbotParams
 from rt_core import dfk
-from rt_core.dfk import (K_DFK_SIZE, S_DFK_SIZE, S_X, measurement_update_k, noisy_row_update_k, row_update_k,
-                         time_update_k)
+from rt_core.dfk import (
+    K_DFK_SIZE,
+    S_DFK_SIZE,
+    S_X,
+    measurement_update_k,
+    noisy_row_update_k,
+    row_update_k,
+    time_update_k,
+)
 from wire.layout import Field, Layout
 
 KINDS = ("fbc", "fbc_dfk")
 MEASUREMENTS = ("counts", "edges")
 """What the filter's angle measurement is: "counts", the middle of the hall count's bin every cycle
 (the paper's setting, quantized to 1.309 mrad); "edges", the exact angle of each hall edge at its
-FPGA timestamp, and between edges only the count's bin as a bound (docs/CONTROL.md "Smooth hold")."""
+FPGA timestamp, and between edges the count's bin (docs/CONTROL.md "Smooth hold"); with the torque
+off, the counts."""
 
 KP_MAX = 1.0e4  # 1/s^2: a 100 rad/s natural frequency, far above any therapy motion
 KD_MAX = 1.0e3  # 1/s: kd * rt_dt = 1 at 1 kHz, beyond which the sampled derivative loop misbehaves
@@ -354,8 +362,12 @@ def _edge_update_k(K: np.ndarray, S: np.ndarray, j: int, z: np.ndarray) -> float
     """The filter's correction of joint j from a measurement record z (layout Z_*) in "edges"
     measurement: at a new hall edge the exact angle it was at `age` s ago,
     th(t - a) = th - a dth + a^2/2 (vt + d) - a^3/6 dd with the flat input vt of the last period held;
-    with no new edge, nothing, unless the prediction has left the count's bin, which is then
-    corrected to the bin's nearer bound. Returns the innovation."""
+    with no new edge, the count's bin: when the estimate's angle variance exceeds the bin's own
+    (res^2/12, a uniform angle over the bin) the bin centre is fused with the noise that brings the
+    posterior variance to exactly the bin's, so between edges the covariance (and with it the speed
+    and disturbance uncertainty) stays bounded by what the count says instead of growing until an
+    edge throws the estimate; then, if the prediction has left the bin, it is corrected to the bin's
+    nearer bound. Returns the innovation."""
     age = z[Z_AGE + j]
     if math.isfinite(age):
         a2 = 0.5 * age * age
@@ -434,6 +446,8 @@ def control_step(K: np.ndarray, S: np.ndarray, q_meas: np.ndarray, dq_meas: np.n
     """
     rest1 = ref[1] == 0.0 and ref[2] == 0.0  # the joint's reference rests: the hold's settings apply
     rest2 = ref[4] == 0.0 and ref[5] == 0.0
+    # "edges" reads the counts while the torque is off: the brakes hold the arm in one count, so the
+    # filter leaves the drives-off phase at the bin with no phantom speed (torque_onset_k)
     if K[K_MEASUREMENT] > 0.5 and torque_on:
         out[O_INNOV] = _edge_update_k(K, S, 0, q_meas)
         out[O_INNOV + 1] = _edge_update_k(K, S, 1, q_meas)

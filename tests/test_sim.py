@@ -158,7 +158,8 @@ def test_the_smooth_hold_removes_the_quantization_chatter_at_rest():
     slow disturbance rate, smoothing at rest) holds the same dwells an order of magnitude smoother
     with the tracking error of the same order once moving: within 2x the count-based controller's
     after the task's first 0.5 s, where its slow disturbance rate lags the change from holding to
-    moving (that transient stays under 0.25 degrees). Figures: docs/CONTROL.md "Smooth hold"."""
+    moving, and within issue 16's 0.1 degrees over the whole task, its start transient included.
+    Figures: docs/CONTROL.md "Smooth hold"."""
     from rt_core.control import PRESETS
 
     def max_error_deg(result, after):
@@ -171,8 +172,36 @@ def test_the_smooth_hold_removes_the_quantization_chatter_at_rest():
     for j in range(2):
         assert hold["ripple_rest_nm"][j] < counts["ripple_rest_nm"][j] / 10
         assert max_error_deg(hold_run, 0.5)[j] < 2 * max_error_deg(counts_run, 0.5)[j]
-        assert hold["max_abs_err_deg"][j] < 0.25
+        assert hold["max_abs_err_deg"][j] < 0.1
         assert hold["saturated_cycles"][j] == 0
+
+
+def test_the_smooth_hold_does_not_hunt_after_enable():
+    """Enabled at the simple task's start pose on the vertical arm, no patient, smooth-hold's hold used
+    to hunt: 5-6 mrad peak to peak at 2.3 Hz over seconds 1-4 (the filter came out of the drives-off
+    phase with a phantom speed and smoothing stages holding the drives-off feedback, and its
+    covariance grew without bound between edges, so each edge threw the speed and disturbance
+    estimates). Now the first half second after the release is still to a fraction of a count, and
+    over seconds 1-4 joint 2 stays within a tenth of a count and joint 1 within 2.5 counts, the
+    hunt's 4 (it still swings about 2 counts, 2.5 mrad: docs/CONTROL.md "Smooth hold")."""
+    from closed_loop import Loop
+
+    from model.params import DEFAULT_PARAMS
+    from rt_core import mailbox as MB
+    from rt_core.control import PRESETS
+    from rt_core.telemetry import T_QTRUE1
+
+    loop = Loop("vertical", "none", controller=PRESETS["smooth-hold"])
+    loop.step(200)
+    loop.command(MB.CMD_ENABLE)
+    first = len(loop.rows)
+    loop.step(4000)
+    q = np.array(loop.rows[first:])[:, T_QTRUE1:T_QTRUE1 + 2]
+    count = DEFAULT_PARAMS.joints[0].rad_per_count
+    assert np.ptp(q[:500], axis=0).max() < 0.5 * count
+    hold = np.ptp(q[1000:], axis=0)
+    assert hold[1] < 0.1 * count
+    assert hold[0] < 2.5 * count
 
 
 @pytest.mark.parametrize("fidelity", ["full", "ideal"])
