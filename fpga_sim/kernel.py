@@ -78,8 +78,15 @@ from fpga_sim.drive import (
     X_Q2,
     X_S1,
 )
-from model.arm import forward_dynamics_sc_k, jacobian_sc_k, mass_sc_k
-from model.jit import njit
+from model.arm import (
+    FrozenDynamics,
+    forward_dynamics_sc_k,
+    frozen_accel_k,
+    frozen_dynamics_sc_k,
+    jacobian_sc_k,
+    mass_sc_k,
+)
+from model.jit import njit, njit_inline
 
 # The substeps test whether a joint left its hall bin on x = DIR q x (1 / RES) rather than on the
 # counts w = DIR q / RES the edges are computed from (a division, ~4x the cost of a multiplication).
@@ -88,7 +95,12 @@ from model.jit import njit
 # also say "no edge"; nearer than that, the test is made on w itself. Counts and edge times are
 # therefore exactly those of the division in every substep.
 EDGE_NEAR = 1e-12
-AmplifierConstants = tuple[float, float, float, float, float, float, float, float, float, float]
+# Substeps over which the rigid body's configuration-dependent terms are held (docs/FPGA.md
+# "Multirate rigid body"): one RT period at the default 20 substeps, in which the configuration moves
+# < 3 mrad at the arm's 3 rad/s. Measured: holding them for 5 or 10 substeps instead changes the
+# energy error of free motion by nothing measurable and costs 4-10 % of the kernel's time.
+DYNAMICS_SPAN = 20
+AmplifierConstants = tuple[float, float, float, float, float, float, float, float, float, float, float]
 
 
 @njit
@@ -101,17 +113,20 @@ def seed_noise(seed: int) -> None:
 def _amplifier_constants_k(D: np.ndarray, k: int, h: float) -> AmplifierConstants:
     """Joint k's current-loop and electrics constants, folded once per period for `_amplifier_k`:
     (continuous limit, its square, I^2 t budget, peak limit, Kp, Ki h, back-calculation gain Ki h / Kp,
-    1 / R, ZOH pole, mean-current factor)."""
+    ZOH pole a, its input gain (1 - a) / R, mean-current factor m, its input gain (1 - m) / R)."""
     icont = D[DRV_ICONT1 + k]
     kp = D[DRV_KP1 + k]
     kih = D[DRV_KI1 + k] * h
-    return (icont, icont * icont, D[DRV_I2T1 + k], D[DRV_IPEAK1 + k], kp, kih, kih / kp, D[DRV_INVR1 + k],
-            D[DRV_AD1 + k], D[DRV_AVG1 + k])
+    ad = D[DRV_AD1 + k]
+    avg = D[DRV_AVG1 + k]
+    inv_r = D[DRV_INVR1 + k]
+    return (icont, icont * icont, D[DRV_I2T1 + k], D[DRV_IPEAK1 + k], kp, kih, kih / kp, ad, (1.0 - ad) * inv_r,
+            avg, (1.0 - avg) * inv_r)
 
 
-@njit
+@njit_inline
 def _amplifier_k(amp: AmplifierConstants, i_ref: float, i_noise: float, i: float, s: float, used: float,
-                 back_emf: float, vbus: float, h: float
+                 back_emf: float, vbus: float, h: float, limited: bool
                  ) -> tuple[float, float, float, float, float, bool, bool]:
     """One substep of a joint's current limit, PI, voltage saturation and R-L electrics, from its
     state (current i, PI integrator s, I^2 t integral `used`) and constants `amp`
@@ -120,24 +135,40 @@ def _amplifier_k(amp: AmplifierConstants, i_ref: float, i_noise: float, i: float
     Returns (i, s, used after the substep, mean motor current over the substep, applied voltage,
     setpoint clamped, voltage saturated). The mean, not the end value, is what makes the torque
     impulse exact under ZOH. The state travels in locals through a period's substeps and is
-    written back to the state vector X once per period."""
-    icont, icont2, budget, ipeak, kp, kih, kbc, inv_r, ad, avg = amp
+    written back to the state vector X once per period. `limited` False: the caller knows |i_ref|
+    is within the continuous limit, so neither the limit nor the I^2 t integral (left to the caller)
+    is evaluated."""
+    icont, icont2, budget, ipeak, kp, kih, kbc, ad, g_end, avg, g_mean = amp
     # I^2 t fold-back: the peak is allowed while the heating integral is below its budget; at the
     # continuous limit the integral stands still, so a folded drive stays folded under a persisting
     # demand and is released as soon as the demand drops below continuous (no chatter either way).
-    lim = icont if used >= budget else ipeak
-    i_sp = min(max(i_ref, -lim), lim)
-    used = max(used + (i_sp * i_sp - icont2) * h, 0.0)
+    i_sp = i_ref
+    if limited:
+        lim = icont if used >= budget else ipeak
+        i_sp = min(max(i_ref, -lim), lim)
+        used = max(used + (i_sp * i_sp - icont2) * h, 0.0)
     # PI on the sampled current. Anti-windup by back-calculation with tracking time Ti = Kp / Ki
     # (gain kbc = Ki h / Kp) plus a +-VBUS bound on the integrator: it recovers from saturation
     # 2-3x faster than conditional integration, which leaves the integrator uncharged.
-    e = i_sp - (i + i_noise)
-    u = kp * e + s
+    # Written for a short dependency chain from one substep's current to the next (the substep loop
+    # is latency-bound): kp i and a i are the only products of i on it.
+    target = i_sp - i_noise
+    e = target - i
+    u = (s + kp * target) - kp * i
     v = min(max(u, -vbus), vbus)
     s = min(max(s + kih * e + kbc * (v - u), -vbus), vbus)
-    # L di/dt = v - R i - ke omega, exact for v and omega held over the substep.
-    i_inf = (v - back_emf) * inv_r
-    return i_inf + (i - i_inf) * ad, s, used, i_inf + (i - i_inf) * avg, v, i_sp != i_ref, u != v
+    # L di/dt = v - R i - ke omega, exact for v and omega held over the substep:
+    # i <- a i + (1 - a) (v - ke omega) / R, and its mean over the substep likewise with m.
+    w = v - back_emf
+    return ad * i + g_end * w, s, used, avg * i + g_mean * w, v, i_sp != i_ref, u != v
+
+
+@njit
+def _bin_margins_k(b: float) -> tuple[float, float]:
+    """Bounds of hall bin b's interior on the product scale of the substeps' test: farther than
+    EDGE_NEAR (|b| + 2) from both edges."""
+    near = EDGE_NEAR * (abs(b) + 2.0)
+    return b + near, b + 1.0 - near
 
 
 @njit
@@ -197,16 +228,25 @@ def sense(D: np.ndarray, X: np.ndarray, meas: np.ndarray) -> None:
 
 @njit
 def _rotate_k(s: float, c: float, d: float) -> tuple[float, float]:
-    """sin/cos of (angle + d) from sin/cos of angle, for the tiny d of one substep (|d| < 1e-3 rad
-    at any speed the arm reaches): 5th-order series, error below 1e-17, so the 20 rotations of a
-    period stay at rounding level before the exact recompute at the next period. The series'
-    constants are products by 1/24 and 1/120, not divisions (4 fewer per substep): d^2/24 < 5e-8
-    differs from d^2 (1/24) by at most 1 ulp, 1e-23, which can move 0.5 - d^2/24 by one ulp only
-    when it falls within 1e-23 of a rounding boundary (docs/BENCHMARKS.md "Plant side")."""
+    """sin/cos of (angle + d) from sin/cos of angle, for the small d between two spans' midpoints
+    (|d| < 2e-3 rad at any speed the arm reaches): 5th-order series, error below 1e-16, so the
+    rotations of a period stay at rounding level before the exact recompute at the next period."""
     d2 = d * d
     cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0))
     sd = d * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0)))
     return s * cd + c * sd, c * cd - s * sd
+
+
+@njit
+def _configuration_terms_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: float, pushed: bool, fx: float,
+                           fy: float) -> tuple[FrozenDynamics, float, float]:
+    """The rigid body's terms held over a span of substeps at one configuration (sin/cos of its
+    angles): `frozen_dynamics_sc_k`, and the joint torques J^T f of the handle force (fx, fy)."""
+    frozen = frozen_dynamics_sc_k(P, s1, c1, s2, c2)
+    if not pushed:
+        return frozen, 0.0, 0.0
+    j11, j12, j21, j22 = jacobian_sc_k(P, s1, c1, s2, c2)
+    return frozen, j11 * fx + j21 * fy, j12 * fx + j22 * fy
 
 
 @njit
@@ -286,14 +326,43 @@ def _braked_k(D: np.ndarray, P: np.ndarray, X: np.ndarray, c2: float, dq1: float
 def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, tau_dist: np.ndarray,
                 f_ext: np.ndarray, meas: np.ndarray) -> None:
     """Advance the full emulation one RT period: per substep current loop, electrics, gearbox,
-    friction and rigid body (semi-implicit Euler); then `sense` plus the period's voltages (last and
-    mean), mean currents, saturation flags and handle force."""
+    friction and rigid body (semi-implicit Euler, the configuration's terms of the dynamics held at
+    the period's midpoint: docs/FPGA.md "Multirate rigid body"); then `sense` plus the period's
+    voltages (last and mean), mean currents, saturation flags and handle force."""
     nsub = int(D[DRV_NSUB])
     if tau_dist.shape[0] != nsub or tau_dist.shape[1] != 2 or meas.shape[0] != M_SIZE:
         raise ValueError("tau_dist must be (substeps, 2) and meas (M_SIZE,)")
+    # Brakes: a new command restarts the switching timer; nothing to do while both are open and
+    # commanded open (the offline simulator's case).
+    if X[X_BRAKE_CMD] != X[X_BRAKE_LATCH]:
+        X[X_BRAKE_LATCH] = X[X_BRAKE_CMD]
+        X[X_BRAKE_TIMER] = 0.0
+    open_brakes = X[X_BRAKE_CMD] > 0.5 and X[X_BRAKE1] == 0.0 and X[X_BRAKE1 + 1] == 0.0
+    # The substeps are compiled twice from one function: for a nominal period (the brakes open, no
+    # current noise, no setpoint delay, both setpoints within the continuous current, so neither the
+    # current limit nor the I^2 t fold-back can act) the loop does none of those tests, draws no
+    # random number and calls nothing, and LLVM keeps more of its state in registers. Bit for bit
+    # the general loop's result (tests/test_fpga_sim.py).
+    nominal = (open_brakes and D[DRV_NOISE] <= 0.0 and X[X_LATE] == 0.0
+               and abs(i_ref[0]) <= D[DRV_ICONT1] and abs(i_ref[1]) <= D[DRV_ICONT1 + 1])
+    if nominal:
+        _substeps_k(D, P, X, i_ref, tau_dist, f_ext, meas, True)
+    else:
+        _substeps_k(D, P, X, i_ref, tau_dist, f_ext, meas, False)
+
+
+@njit_inline
+def _substeps_k(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, tau_dist: np.ndarray,
+                f_ext: np.ndarray, meas: np.ndarray, nominal: bool) -> None:
+    """`step_period`'s substeps and measurement. `nominal` (the caller has checked it): the brakes
+    are open, D[DRV_NOISE] is 0, X[X_LATE] is 0 and |i_ref| is within each joint's continuous
+    current, so the loop leaves those cases out; the I^2 t integral, which only falls then, is
+    advanced after the loop by the same sums."""
+    nsub = int(D[DRV_NSUB])
     h = D[DRV_DT]
     vbus = D[DRV_VBUS]
-    noise = D[DRV_NOISE]
+    noise = 0.0 if nominal else D[DRV_NOISE]
+    braking = not nominal and not (X[X_BRAKE_CMD] > 0.5 and X[X_BRAKE1] == 0.0 and X[X_BRAKE1 + 1] == 0.0)
     veps2 = D[DRV_VEPS] * D[DRV_VEPS]
     fx = f_ext[0]
     fy = f_ext[1]
@@ -320,39 +389,50 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
     # hall counting: the joint angles on the counting scale (DIR q, rad; in counts once divided by
     # RES), the bins they were in (edges change them) and how near an edge the test must be exact
     dir1, res1, dir2, res2 = D[DRV_DIR1], D[DRV_RES1], D[DRV_DIR1 + 1], D[DRV_RES1 + 1]
-    inv_res1 = 1.0 / res1
-    inv_res2 = 1.0 / res2
-    hq1 = dir1 * q1
-    hq2 = dir2 * q2
+    count1 = dir1 * (1.0 / res1)  # counts per rad; DIR = +-1, so q count1 = (DIR q) (1 / RES) exactly
+    count2 = dir2 * (1.0 / res2)
     bin1 = X[X_BIN1]
     bin2 = X[X_BIN1 + 1]
-    near1 = EDGE_NEAR * (abs(bin1) + 2.0)
-    near2 = EDGE_NEAR * (abs(bin2) + 2.0)
+    lo1, hi1 = _bin_margins_k(bin1)
+    lo2, hi2 = _bin_margins_k(bin2)
     X[X_EDGE_NEW1] = X[X_EDGE_NEW1 + 1] = 0.0
     t0 = X[X_NSTEP] * h
     # RT timing jitter: the new setpoints arrive X_LATE substeps into the period (docs/FPGA.md)
-    late = X[X_LATE]
+    late = 0.0 if nominal else X[X_LATE]
     old1 = X[X_IREF_OLD1]
     old2 = X[X_IREF_OLD1 + 1]
-    # sin/cos of the angles: exact once per period, then rotated by each substep's increment
-    sn1, cs1, sn2, cs2 = math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2)
-    # Brakes: a new command restarts the switching timer; nothing to do while both are open and
-    # commanded open (the offline simulator's case), so that path costs one test per substep.
-    if X[X_BRAKE_CMD] != X[X_BRAKE_LATCH]:
-        X[X_BRAKE_LATCH] = X[X_BRAKE_CMD]
-        X[X_BRAKE_TIMER] = 0.0
-    braking = not (X[X_BRAKE_CMD] > 0.5 and X[X_BRAKE1] == 0.0 and X[X_BRAKE1 + 1] == 0.0)
+    # The rigid body's configuration-dependent terms (M^-1, Coriolis coefficient, gravity, the handle
+    # force's J^T f) once every DYNAMICS_SPAN substeps, at the configuration predicted for the middle
+    # of the span's evaluation points (semi-implicit Euler evaluates at each substep's start, so the
+    # middle of K substeps is (K - 1) h / 2 ahead): the error of the span's impulse is then second
+    # order in its motion, and free motion keeps the energy error of per-substep evaluation
+    # (docs/FPGA.md "Multirate rigid body"). Exact sin/cos at the period's first span, then rotated by
+    # the increments between spans.
+    half = 0.5 * (DYNAMICS_SPAN - 1) * h
+    qm1 = q1 + half * dq1
+    qm2 = q2 + half * dq2
+    sn1, cs1, sn2, cs2 = math.sin(qm1), math.cos(qm1), math.sin(qm2), math.cos(qm2)
+    frozen, tau_f1, tau_f2 = _configuration_terms_k(P, sn1, cs1, sn2, cs2, pushed, fx, fy)
     v1 = v2 = 0.0
     vsum1 = vsum2 = isum1 = isum2 = 0.0
     vsat1 = vsat2 = isat1 = isat2 = False
     for n in range(nsub):
+        if n > 0 and n % DYNAMICS_SPAN == 0:
+            mid1 = q1 + half * dq1
+            mid2 = q2 + half * dq2
+            sn1, cs1 = _rotate_k(sn1, cs1, mid1 - qm1)
+            sn2, cs2 = _rotate_k(sn2, cs2, mid2 - qm2)
+            qm1, qm2 = mid1, mid2
+            frozen, tau_f1, tau_f2 = _configuration_terms_k(P, sn1, cs1, sn2, cs2, pushed, fx, fy)
         # Drawn here, not inside _amplifier_k: an RNG call there keeps it from inlining (3x slower).
         z1 = noise * np.random.standard_normal() if noise > 0.0 else 0.0
         z2 = noise * np.random.standard_normal() if noise > 0.0 else 0.0
         a1 = old1 if n < late else ir1
         a2 = old2 if n < late else ir2
-        i1, pi1, used1, im1, v1, c1, s1 = _amplifier_k(amp1, a1, z1, i1, pi1, used1, emf1 * dq1, vbus, h)
-        i2, pi2, used2, im2, v2, c2, s2 = _amplifier_k(amp2, a2, z2, i2, pi2, used2, emf2 * dq2, vbus, h)
+        i1, pi1, used1, im1, v1, c1, s1 = _amplifier_k(amp1, a1, z1, i1, pi1, used1, emf1 * dq1, vbus, h,
+                                                       not nominal)
+        i2, pi2, used2, im2, v2, c2, s2 = _amplifier_k(amp2, a2, z2, i2, pi2, used2, emf2 * dq2, vbus, h,
+                                                       not nominal)
         vsum1 += v1
         vsum2 += v2
         isum1 += im1
@@ -361,41 +441,39 @@ def step_period(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
         isat2 |= c2
         vsat1 |= s1
         vsat2 |= s2
-        tau1 = tpa1 * im1 - bv1 * dq1 - fc1 * dq1 / math.sqrt(dq1 * dq1 + veps2) + tau_dist[n, 0]
-        tau2 = tpa2 * im2 - bv2 * dq2 - fc2 * dq2 / math.sqrt(dq2 * dq2 + veps2) + tau_dist[n, 1]
-        if pushed:
-            j11, j12, j21, j22 = jacobian_sc_k(P, sn1, cs1, sn2, cs2)
-            tau1 += j11 * fx + j21 * fy
-            tau2 += j12 * fx + j22 * fy
-        ddq1, ddq2 = forward_dynamics_sc_k(P, sn1, cs1, sn2, cs2, dq1, dq2, tau1, tau2)
+        tau1 = tpa1 * im1 - bv1 * dq1 - fc1 * dq1 / math.sqrt(dq1 * dq1 + veps2) + tau_dist[n, 0] + tau_f1
+        tau2 = tpa2 * im2 - bv2 * dq2 - fc2 * dq2 / math.sqrt(dq2 * dq2 + veps2) + tau_dist[n, 1] + tau_f2
+        ddq1, ddq2 = frozen_accel_k(frozen, dq1, dq2, tau1, tau2)
         if braking:
             dq1, dq2 = _braked_k(D, P, X, cs2, dq1, dq2, ddq1, ddq2, h)
         else:
             dq1 += h * ddq1
             dq2 += h * ddq2
-        q1 += h * dq1
-        q2 += h * dq2
-        sn1, cs1 = _rotate_k(sn1, cs1, h * dq1)
-        sn2, cs2 = _rotate_k(sn2, cs2, h * dq2)
+        q1_old, q1 = q1, q1 + h * dq1
+        q2_old, q2 = q2, q2 + h * dq2
         # Has the angle left its bin (w = DIR q / RES outside [bin, bin + 1))? Decided on the product by
         # 1 / RES, within `near` of an edge on the exact quotient: the same outcome and the same w
         # (EDGE_NEAR), with no division in the substeps that stay inside a bin.
-        hq1_old, hq1 = hq1, dir1 * q1
-        hq2_old, hq2 = hq2, dir2 * q2
-        x1 = hq1 * inv_res1
-        x2 = hq2 * inv_res2
-        if x1 < bin1 + near1 or x1 >= bin1 + 1.0 - near1:
-            w1 = hq1 / res1
+        x1 = q1 * count1
+        x2 = q2 * count2
+        if x1 < lo1 or x1 >= hi1:
+            w1 = dir1 * q1 / res1
             if w1 < bin1 or w1 >= bin1 + 1.0:
-                _count_edges_k(D, X, 0, hq1_old / res1, w1, t0 + n * h, h)
+                _count_edges_k(D, X, 0, dir1 * q1_old / res1, w1, t0 + n * h, h)
                 bin1 = X[X_BIN1]
-                near1 = EDGE_NEAR * (abs(bin1) + 2.0)
-        if x2 < bin2 + near2 or x2 >= bin2 + 1.0 - near2:
-            w2 = hq2 / res2
+                lo1, hi1 = _bin_margins_k(bin1)
+        if x2 < lo2 or x2 >= hi2:
+            w2 = dir2 * q2 / res2
             if w2 < bin2 or w2 >= bin2 + 1.0:
-                _count_edges_k(D, X, 1, hq2_old / res2, w2, t0 + n * h, h)
+                _count_edges_k(D, X, 1, dir2 * q2_old / res2, w2, t0 + n * h, h)
                 bin2 = X[X_BIN1 + 1]
-                near2 = EDGE_NEAR * (abs(bin2) + 2.0)
+                lo2, hi2 = _bin_margins_k(bin2)
+    if nominal:  # the I^2 t integrals the loop left out, in the same sums: they only fall, and 0 stays 0
+        for n in range(nsub):
+            if used1 <= 0.0 and used2 <= 0.0:
+                break
+            used1 = max(used1 + (ir1 * ir1 - amp1[1]) * h, 0.0)
+            used2 = max(used2 + (ir2 * ir2 - amp2[1]) * h, 0.0)
     X[X_I1], X[X_S1], X[X_I2T1] = i1, pi1, used1
     X[X_I1 + 1], X[X_S1 + 1], X[X_I2T1 + 1] = i2, pi2, used2
     X[X_IREF_OLD1] = ir1

@@ -108,12 +108,20 @@ def mass_sc_k(P: np.ndarray, c2: float) -> tuple[float, float, float]:
 
 
 @njit
+def _coriolis_gravity_sc_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: float
+                           ) -> tuple[float, float, float]:
+    """The configuration's share of C dq + G: the Coriolis coefficient h (C dq = (-h (2 dq1 dq2 +
+    dq2^2), h dq1^2)), link 1's gravity term g1 s1 and the gravity torque of link 2, G(q) =
+    (g12 - g1 s1, g12)."""
+    return -P[P_B] * s2, P[P_G1] * s1, P[P_G2] * (s1 * c2 + c1 * s2)
+
+
+@njit
 def bias_sc_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: float, dq1: float, dq2: float
               ) -> tuple[float, float]:
     """C(q, dq) dq + G(q) from sin/cos of the joint angles."""
-    h = -P[P_B] * s2
-    g12 = P[P_G2] * (s1 * c2 + c1 * s2)
-    return (-h * (2.0 * dq1 * dq2 + dq2 * dq2) - P[P_G1] * s1 + g12, h * dq1 * dq1 + g12)
+    h, g1s1, g12 = _coriolis_gravity_sc_k(P, s1, c1, s2, c2)
+    return (-h * (2.0 * dq1 * dq2 + dq2 * dq2) - g1s1 + g12, h * dq1 * dq1 + g12)
 
 
 @njit
@@ -131,6 +139,32 @@ def forward_dynamics_sc_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: fl
     m11, m12, m22 = mass_sc_k(P, c2)
     b1, b2 = bias_sc_k(P, s1, c1, s2, c2, dq1, dq2)
     return solve_mass_k(m11, m12, m22, tau1 - b1, tau2 - b2)
+
+
+FrozenDynamics = tuple[float, float, float, float, float, float]
+
+
+@njit
+def frozen_dynamics_sc_k(P: np.ndarray, s1: float, c1: float, s2: float, c2: float) -> FrozenDynamics:
+    """The configuration-dependent terms of the dynamics at one configuration, for a caller that
+    holds the configuration over several steps while the velocities and torques change (the FPGA
+    emulation's substeps, docs/FPGA.md "Multirate rigid body"): M^-1 as (i11, i12, i22), the
+    Coriolis coefficient h and gravity G = (g1, g2); `frozen_accel_k` takes them."""
+    m11, m12, m22 = mass_sc_k(P, c2)
+    inv_det = 1.0 / (m11 * m22 - m12 * m12)
+    h, g1s1, g12 = _coriolis_gravity_sc_k(P, s1, c1, s2, c2)
+    return m22 * inv_det, -m12 * inv_det, m11 * inv_det, h, g12 - g1s1, g12
+
+
+@njit
+def frozen_accel_k(F: FrozenDynamics, dq1: float, dq2: float, tau1: float, tau2: float
+                   ) -> tuple[float, float]:
+    """Joint accelerations M^-1 (tau - C dq - G) with the configuration's terms F
+    (`frozen_dynamics_sc_k`) and the velocity dependence of C dq exact: no division, no trig."""
+    i11, i12, i22, h, g1, g2 = F
+    r1 = tau1 + h * (2.0 * dq1 * dq2 + dq2 * dq2) - g1
+    r2 = tau2 - h * dq1 * dq1 - g2
+    return i11 * r1 + i12 * r2, i12 * r1 + i22 * r2
 
 
 @njit
