@@ -468,10 +468,16 @@ def test_bad_shapes_and_states_are_rejected():
 def test_hall_edges_are_timestamped_where_the_angle_crosses_them_at_40_mhz():
     """Each period reports its last counted edge: the count boundary it crossed (the exact angle
     there) and its age on the FPGA clock, here checked against the trajectory itself, sampled at
-    every substep by running the same motion one substep per period."""
-    fine = replace(P0, timing=replace(P0.timing, rt_dt=P0.timing.fpga_dt))
+    every substep by running the same motion one substep per period. The arm horizontal and its
+    inertia's coupling term b (ARM_MODEL) zero: an inertia that does not depend on the configuration,
+    so holding the configuration's terms over a period (docs/FPGA.md "Multirate rigid body") changes
+    nothing and the two runs move alike."""
+    uncoupled = horizontal(P0)
+    fine = replace(uncoupled, timing=replace(P0.timing, rt_dt=P0.timing.fpga_dt))
+    P = model.pack_model(uncoupled)
+    P[model.P_B] = 0.0
     start = dict(q0=(0.0, 0.0), dq0=(0.9, -0.4))  # on a boundary: an edge in the first substep
-    coarse, sub = Rig(horizontal(P0), **start), Rig(horizontal(fine), **start)
+    coarse, sub = Rig(uncoupled, P=P, **start), Rig(fine, P=P, **start)
     res, h, tick = P0.joint1.rad_per_count, P0.timing.fpga_dt, 1.0 / P0.timing.fpga_clock
     n = P0.timing.substeps
     seen = 0
@@ -526,3 +532,32 @@ def test_a_late_setpoint_applies_the_previous_one_for_the_late_substeps():
     on_time, late = mean_current(0), mean_current(10)
     assert np.all(late < on_time - 0.2 * np.array([1.5, 0.6]))
     assert mean_current(19)[0] < late[0]
+
+
+def test_nominal_period_loop_is_the_general_loop_bit_for_bit():
+    """A nominal period (brakes open, no current noise, no setpoint delay, setpoints within the continuous
+    current) runs on a substep loop compiled without those cases, the I^2 t integral advanced after it:
+    state and measurement must be exactly those of the general loop, over periods that move, cross hall
+    edges, carry a disturbance and a handle force, and start with heat in the I^2 t integral."""
+    from fpga_sim.drive import DRV_ICONT1
+    from fpga_sim.kernel import _substeps_k
+
+    D = fs.pack_drive(P0)
+    P = model.pack_model(P0, include_rotor=True)
+    X = fs.new_state(P0, q0=(0.3, 1.1), dq0=(1.5, -2.0))
+    X[fs.X_I2T1:fs.X_I2T2 + 1] = (50.0, 1e-4)  # the second runs out within a period
+    nsub = int(D[fs.DRV_NSUB])
+    rng = np.random.default_rng(7)
+    icont = min(D[DRV_ICONT1], D[DRV_ICONT1 + 1])
+    edges = 0.0
+    for k in range(300):
+        i_ref = np.array([0.9 * icont * math.sin(0.02 * k), -0.6 * icont * math.cos(0.03 * k)])
+        tau_dist = rng.normal(0.0, 0.5, (nsub, 2))
+        f_ext = np.array([3.0, -2.0]) if k % 3 == 0 else np.zeros(2)
+        X_general, meas, meas_general = X.copy(), fs.new_measurement(), fs.new_measurement()
+        fs.step_period(D, P, X, i_ref, tau_dist, f_ext, meas)
+        _substeps_k(D, P, X_general, i_ref, tau_dist, f_ext, meas_general, False)
+        np.testing.assert_array_equal(X, X_general)
+        np.testing.assert_array_equal(meas, meas_general)
+        edges += X[fs.X_EDGE_NEW1] + X[fs.X_EDGE_NEW1 + 1]
+    assert edges > 50 and 0.0 < X[fs.X_I2T1] < 50.0 and X[fs.X_I2T2] == 0.0
