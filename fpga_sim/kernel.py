@@ -120,8 +120,8 @@ def _amplifier_constants_k(D: np.ndarray, k: int, h: float) -> AmplifierConstant
     ad = D[DRV_AD1 + k]
     avg = D[DRV_AVG1 + k]
     inv_r = D[DRV_INVR1 + k]
-    return (icont, icont * icont, D[DRV_I2T1 + k], D[DRV_IPEAK1 + k], kp, kih, kih / kp, ad, (1.0 - ad) * inv_r,
-            avg, (1.0 - avg) * inv_r)
+    return (icont, icont * icont, D[DRV_I2T1 + k], D[DRV_IPEAK1 + k], kp, kih, kih / kp, ad,
+            (1.0 - ad) * inv_r, avg, (1.0 - avg) * inv_r)
 
 
 @njit_inline
@@ -469,7 +469,7 @@ def _substeps_k(D: np.ndarray, P: np.ndarray, X: np.ndarray, i_ref: np.ndarray, 
                 bin2 = X[X_BIN1 + 1]
                 lo2, hi2 = _bin_margins_k(bin2)
     if nominal:  # the I^2 t integrals the loop left out, in the same sums: they only fall, and 0 stays 0
-        for n in range(nsub):
+        for _ in range(nsub):
             if used1 <= 0.0 and used2 <= 0.0:
                 break
             used1 = max(used1 + (ir1 * ir1 - amp1[1]) * h, 0.0)
