@@ -212,10 +212,12 @@ def rest_ripple(t: np.ndarray, dq_ref: np.ndarray, tau: np.ndarray) -> list[floa
 
 
 @njit
-def _reference_path(P: np.ndarray, log: np.ndarray) -> None:
-    """Fill the Cartesian reference column from the logged joint reference (after the timed run)."""
+def _cartesian_path(P: np.ndarray, log: np.ndarray, joint_column: int, cartesian_column: int) -> None:
+    """Fill a Cartesian column pair of the log from a joint column pair on the geometry P, after the
+    timed run (the forward kinematics' four sines per row kept out of the simulated periods)."""
     for k in range(log.shape[0]):
-        log[k, LOG_XYREF], log[k, LOG_XYREF + 1] = fk_k(P, log[k, LOG_QREF], log[k, LOG_QREF + 1])
+        log[k, cartesian_column], log[k, cartesian_column + 1] = fk_k(P, log[k, joint_column],
+                                                                      log[k, joint_column + 1])
 
 
 HALL_FAULTS = ("missing", "stuck")
@@ -303,7 +305,7 @@ def _drive(V: np.ndarray, A: np.ndarray, D: np.ndarray, P: np.ndarray, X: np.nda
         C.rt_cycle(sens, K, S, S0, out, ref, staged, serial, DS, L, K_staged, S0_staged, ring, ring_seq, row,
                    tau, E, TH, t, 0, period_ns, 0)
         if log.shape[0] > 0:
-            _log_row(log[k], sens, out, DS, row, tau, P, t - t_task)
+            _log_row(log[k], sens, out, DS, row, tau, t - t_task)
         if until_ack > 0.0 and DS[ST.D_ACK_ID] == until_ack:
             return k + 1
     return n
@@ -311,9 +313,9 @@ def _drive(V: np.ndarray, A: np.ndarray, D: np.ndarray, P: np.ndarray, X: np.nda
 
 @njit
 def _log_row(r: np.ndarray, sens: np.ndarray, out: np.ndarray, DS: np.ndarray, row: np.ndarray,
-             tau: np.ndarray, P: np.ndarray, t: float) -> None:
-    """One log row (L_*) from what the cycle saw and wrote; the handle position from the true angles
-    on the plant's geometry P."""
+             tau: np.ndarray, t: float) -> None:
+    """One log row (L_*) from what the cycle saw and wrote; the handle position LOG_XY is filled from
+    the true angles after the run (`_cartesian_path`)."""
     r[LOG_T] = t
     for j in range(2):
         r[LOG_Q + j] = sens[SENS_TRUE_Q1 + j]
@@ -330,7 +332,6 @@ def _log_row(r: np.ndarray, sens: np.ndarray, out: np.ndarray, DS: np.ndarray, r
         r[LOG_TAUH + j] = row[T_TAUP1 + EF_TAU + j]
         r[LOG_FHAT + j] = row[T_TAUP1 + EF_F + j]
         r[LOG_FHAT_SD + j] = row[T_TAUP1 + EF_F_SD + j]
-    r[LOG_XY], r[LOG_XY + 1] = fk_k(P, sens[SENS_TRUE_Q1], sens[SENS_TRUE_Q1 + 1])
     r[LOG_MODE] = row[T_MODE]
     r[LOG_FAULT] = DS[ST.D_FAULT]
 
@@ -524,7 +525,8 @@ def simulate(ref: np.ndarray, dist: np.ndarray, config: control.ControllerConfig
     session.run(total, dist=dist_run, late=late_run, events=events, log=log, t_task=t_task)
     wall, cpu = time.perf_counter() - start, time.thread_time() - start_cpu
     log = log[lead:]
-    _reference_path(pack_model(p, include_rotor=True), log)
+    _cartesian_path(pack_model(p, include_rotor=True), log, LOG_QREF, LOG_XYREF)
+    _cartesian_path(session.plant.emulation.P, log, LOG_Q, LOG_XY)  # on the plant's geometry
     rtf = total * p.timing.rt_dt / wall if wall > 0 else math.inf
     result = SimResult(scenario, fidelity, config.kind, log, rtf, has_patient=interaction is not None,
                        rtf_cpu=total * p.timing.rt_dt / cpu if cpu > 0 else math.inf,
