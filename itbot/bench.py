@@ -118,10 +118,13 @@ def bench_sim(quick: bool) -> dict[str, Any]:
                             "rtf_cpu_median": float(np.median([r.rtf_cpu for r in runs])),
                             "load_average": os.getloadavg()[0]}
     if importlib.util.find_spec("mujoco") is not None:
-        rtf = [mujoco_rtf(duration) for _ in range(repeats)]
+        pairs = [mujoco_rtf(duration) for _ in range(repeats)]
+        rtf, cpu = [w for w, _ in pairs], float(np.median([c for _, c in pairs]))
         result["mujoco"] = {"rtf_median": float(np.median(rtf)), "rtf_min": float(min(rtf)),
                             "rtf_max": float(max(rtf)), "runs": repeats, "duration_s": duration,
-                            "full_vs_mujoco": result["full"]["rtf_median"] / float(np.median(rtf))}
+                            "full_vs_mujoco": result["full"]["rtf_median"] / float(np.median(rtf)),
+                            "rtf_cpu_median": cpu,
+                            "full_vs_mujoco_cpu": result["full"]["rtf_cpu_median"] / cpu}
     return result
 
 
@@ -186,9 +189,10 @@ def arm_mjcf(params: Any = None) -> str:
 </mujoco>"""
 
 
-def mujoco_rtf(duration: float) -> float:
-    """Real-time factor of MuJoCo stepping `arm_mjcf` for `duration` s with a constant torque, all
-    steps in one mj_step call (no Python per step): the engine's own speed on the same arm."""
+def mujoco_rtf(duration: float) -> tuple[float, float]:
+    """Real-time factors (wall clock, the thread's CPU time) of MuJoCo stepping `arm_mjcf` for
+    `duration` s with a constant torque, all steps in one mj_step call (no Python per step): the
+    engine's own speed on the same arm."""
     import mujoco
 
     model = mujoco.MjModel.from_xml_string(arm_mjcf())
@@ -196,9 +200,9 @@ def mujoco_rtf(duration: float) -> float:
     data.qpos[:] = (0.3, 0.5)
     data.ctrl[:] = (0.5, 0.2)
     steps = int(round(duration / model.opt.timestep))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     mujoco.mj_step(model, data, nstep=steps)
-    return duration / (time.perf_counter() - t0)
+    return duration / (time.perf_counter() - t0), duration / max(time.thread_time() - c0, 1e-9)
 
 
 def bench_sweep(quick: bool, progress: Callable[[str], None] = lambda _: None) -> dict[str, Any]:
@@ -540,8 +544,9 @@ def format_report(r: dict[str, Any]) -> str:
     if "mujoco" in sim:
         s = sim["mujoco"]
         lines.append(f"   {'MuJoCo, same arm, rigid body, 50 us Euler':<44}{s['rtf_median']:8.0f}x "
-                     f"({s['rtf_min']:.0f} - {s['rtf_max']:.0f}); full fidelity / MuJoCo "
-                     f"{s['full_vs_mujoco']:.1f}x")
+                     f"({s['rtf_min']:.0f} - {s['rtf_max']:.0f}); in CPU time {s['rtf_cpu_median']:.0f}x; "
+                     f"full fidelity / MuJoCo {s['full_vs_mujoco']:.1f}x (CPU time "
+                     f"{s['full_vs_mujoco_cpu']:.1f}x)")
     else:
         lines.append("   MuJoCo comparison: not installed (pip install 'itbot-rt[bench]')")
     for part, fmt in enumerate((format_timing, format_zmq)):
