@@ -150,8 +150,9 @@ def _amplifier_k(amp: AmplifierConstants, i_ref: float, i_noise: float, i: float
     # PI on the sampled current. Anti-windup by back-calculation with tracking time Ti = Kp / Ki
     # (gain kbc = Ki h / Kp) plus a +-VBUS bound on the integrator: it recovers from saturation
     # 2-3x faster than conditional integration, which leaves the integrator uncharged.
-    # Written for a short dependency chain from one substep's current to the next (the substep loop
-    # is latency-bound): kp i and a i are the only products of i on it.
+    # Written for a short dependency chain from one substep's current to the next (kp i and a i are
+    # the only products of i on it); measured no faster on its own (docs/BENCHMARKS.md "Single-run
+    # speed"), the same model with other rounding.
     target = i_sp - i_noise
     e = target - i
     u = (s + kp * target) - kp * i
@@ -229,8 +230,9 @@ def sense(D: np.ndarray, X: np.ndarray, meas: np.ndarray) -> None:
 @njit
 def _rotate_k(s: float, c: float, d: float) -> tuple[float, float]:
     """sin/cos of (angle + d) from sin/cos of angle, for the small d between two spans' midpoints
-    (|d| < 2e-3 rad at any speed the arm reaches): 5th-order series, error below 1e-16, so the
-    rotations of a period stay at rounding level before the exact recompute at the next period."""
+    (|d| < 3e-3 rad at any speed the arm reaches): 5th-order series, error below 1e-16, so the
+    rotations of a period stay at rounding level before the exact recompute at the next period.
+    Not called with the default DYNAMICS_SPAN and 20 substeps (one span per period)."""
     d2 = d * d
     cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0))
     sd = d * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0)))

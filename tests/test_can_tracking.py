@@ -80,7 +80,10 @@ def test_simple_task_over_can_matches_the_in_process_plant(request):
     assert np.all(np.abs(mae["can"] - mae["delayed"]) < 0.15e-3)  # the same loop, to 0.15 mrad
     gap = np.abs(can_q - delayed_q)
     assert gap.max() < 2e-3  # largest in the first 0.25 s: the sag while the drives were enabled
-    assert gap[250:].max() < 1e-3
+    # within a hall count after the sag: the CAN setpoints' quantization can move an edge by a period,
+    # and then the two loops stand a count apart for a while (0.93 mrad with the per-substep rigid body,
+    # 1.05 mrad with the multirate one, docs/FPGA.md)
+    assert gap[250:].max() < RPC
     assert err_can.max() < 0.5 * PAPER_JOINT_ERROR
     assert np.all(mae["direct"] <= mae["can"])  # the period of latency costs, it does not help
 
