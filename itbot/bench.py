@@ -215,7 +215,7 @@ def bench_sweep(quick: bool, progress: Callable[[str], None] = lambda _: None) -
 
     from itbot.sweep import DEFAULT_SPEC, TIMING_COLUMNS, Workers, local_dask_cluster
 
-    spec = replace(DEFAULT_SPEC, plants=6 if quick else 30, scenarios=("paper-s3", "simple-task"),
+    spec = replace(DEFAULT_SPEC, plants=6 if quick else 100, scenarios=("paper-s3", "simple-task"),
                    controllers=(("fbc_dfk", None),))
     runs = list(range(spec.runs))
 

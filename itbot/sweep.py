@@ -563,11 +563,14 @@ def _clock(seconds: float) -> str:
     return f"{m // 60}:{m % 60:02d}:{s:02d}" if m >= 60 else f"{m}:{s:02d}"
 
 
-def chunks(runs: Sequence[int], workers: int, size: int | None = None) -> list[list[int]]:
-    """Runs in chunks: about 8 per worker so the last ones finish together, at most 16 runs each."""
-    n = len(runs)
-    size = size or max(1, min(16, math.ceil(n / (8 * max(workers, 1)))))
-    return [list(runs[i:i + size]) for i in range(0, n, size)]
+def chunks(runs: Sequence[int], workers: int) -> list[list[int]]:
+    """Runs in consecutive chunks whose count is a multiple of the worker count (at least 32 per
+    worker, at most 16 runs each) and whose sizes differ by at most one run, so the workers finish
+    together: a chunk's few ms of dispatch against the tail of a worker still running its last chunk
+    while the other idles (with 8 chunks per worker, 7 % of a 200-run batch on 2 workers)."""
+    n, w = len(runs), max(workers, 1)
+    count = min(n, w * max(32, math.ceil(n / (16 * w))))
+    return [list(runs[k * n // count:(k + 1) * n // count]) for k in range(count)]
 
 
 

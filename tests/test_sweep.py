@@ -297,3 +297,19 @@ def test_runs_that_never_started_are_counted_not_averaged(tmp_path):
     spec = replace(SMALL, scenarios=("paper-s3",))
     files = write_results(tmp_path, spec, [never])
     assert not (tmp_path / "paper-s3.png").exists() and all(f.exists() for f in files)
+
+
+@pytest.mark.parametrize("n, workers", [(60, 2), (6000, 2), (61, 2), (5, 2), (100, 3), (1, 1)])
+def test_chunks_keep_the_workers_busy_to_the_end(n, workers):
+    """Every run once, in order; chunk sizes within one run of each other and the chunk count a
+    multiple of the workers where there are enough runs, so no worker is left a chunk behind (the
+    bench's 60 runs came in 15 chunks of 4: one of 2 workers ran 8, the other 7), and chunks small
+    enough that the last one is a short tail (at least 32 per worker)."""
+    from itbot.sweep import chunks
+
+    parts = chunks(list(range(n)), workers)
+    assert [r for part in parts for r in part] == list(range(n))
+    sizes = {len(part) for part in parts}
+    assert max(sizes) - min(sizes) <= 1 and max(sizes) <= 16
+    assert len(parts) % workers == 0 or len(parts) == n
+    assert len(parts) >= min(n, 32 * workers)
